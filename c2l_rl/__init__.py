@@ -1,0 +1,71 @@
+"""c2l_rl: confounded causal imitation learning with past states as instrumental variables.
+
+TorchRL-native building blocks:
+
+* envs: :func:`make_env` (LunarLanderContinuous, HalfCheetahBullet, AntBullet, Linear),
+  simulator-state recording and :func:`restore_sim_state`;
+* transforms: :class:`ConfoundingNoise` (k-TCN confounding), :class:`IVFinder` (annotates
+  TensorDicts with the instrument ``s_{t-k}``);
+* data: :func:`collect_demonstrations`, :func:`save_demonstrations`, :func:`load_demonstrations`,
+  :func:`resample_from_iv`;
+* stats (Stage I): :func:`hsic_test`, :func:`find_valid_iv`;
+* objectives (Stage II): :class:`MinimaxIVLoss` (C2L*, ResiduIL), :class:`ResamplingIVLoss` (C2L, DoubIL);
+* optim: :class:`OptimisticAdam`;
+* experts and evaluation: :func:`load_expert`, :func:`evaluate_policy`.
+
+Public names are imported lazily (PEP 562), so ``import c2l_rl`` stays cheap and a
+script only pays for the parts it uses.
+"""
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS: dict[str, str] = {
+    # envs
+    "make_env": "c2l_rl.envs.registry",
+    "make_base_env": "c2l_rl.envs.registry",
+    "ENV_NAMES": "c2l_rl.envs.registry",
+    "LinearSystemEnv": "c2l_rl.envs.linear",
+    "restore_sim_state": "c2l_rl.envs.sim_state",
+    # transforms
+    "ConfoundingNoise": "c2l_rl.transforms.confounding",
+    "IVFinder": "c2l_rl.transforms.iv",
+    # data
+    "collect_demonstrations": "c2l_rl.data.demonstrations",
+    "save_demonstrations": "c2l_rl.data.demonstrations",
+    "load_demonstrations": "c2l_rl.data.demonstrations",
+    "summarize_demonstrations": "c2l_rl.data.demonstrations",
+    "resample_from_iv": "c2l_rl.data.resampling",
+    # stats (Stage I)
+    "hsic_test": "c2l_rl.stats.hsic",
+    "HSICResult": "c2l_rl.stats.hsic",
+    "LinearIVRegression": "c2l_rl.stats.iv_regression",
+    "NonlinearIVRegression": "c2l_rl.stats.iv_regression",
+    "find_valid_iv": "c2l_rl.stats.ab_criterion",
+    "IVSearchResult": "c2l_rl.stats.ab_criterion",
+    # objectives (Stage II)
+    "MinimaxIVLoss": "c2l_rl.objectives.minimax",
+    "ResamplingIVLoss": "c2l_rl.objectives.resampling",
+    # optim
+    "OptimisticAdam": "c2l_rl.optim.optimistic",
+    # experts and evaluation
+    "load_expert": "c2l_rl.experts",
+    "evaluate_policy": "c2l_rl.evaluation",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'c2l_rl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
