@@ -1,0 +1,728 @@
+"""HSIC independence tests with Gaussian kernels: exact, Nyström, random Fourier features, permutation.
+
+The Hilbert-Schmidt Independence Criterion (HSIC) measures every kind of dependence between two
+multivariate samples ``x`` ``[n, dx]`` and ``y`` ``[n, dy]``. Stage I of C2L tests the residual of an
+IV regression against a lagged state with it, at small levels and on tens of thousands of pairs,
+so the tests here are built to be both calibrated in the far tail and linear in ``n``.
+
+Methods (``hsic_test(..., method=...)``):
+
+* ``"gamma"``: exact Gram-matrix statistic ``(1/n) sum (HKH) * (HLH)`` with the Gamma null
+  approximation of Gretton et al. (2008). O(n^2) time, computed in row blocks (O(n) memory), float64.
+  Refused above :data:`MAX_EXACT_N` rows.
+* ``"nystrom"``: Nyström features ``k(x, Z) K_ZZ^{-1/2}`` on ``m`` random landmark rows ``Z``.
+* ``"rff"``: random Fourier features ``sqrt(2/m) [cos(W x), sin(W x)]``, ``W ~ N(0, I / sigma^2)``
+  (Zhang, Filippi, Gretton, Sejdinovic 2018).
+  Both feature methods use the statistic ``n ||Phi_c^T Psi_c / n||_F^2`` and its null
+  ``sum_pq lambda_p eta_q z_pq^2`` (``lambda``, ``eta``: eigenvalues of the centred feature
+  covariances), approximated by ``a + b chi2_nu`` matched to its first three cumulants, which are
+  closed-form in ``tr C^r`` (r = 1, 2, 3) of each side. Linear in ``n``.
+* ``"permutation"``: exact statistic with a permutation null (slow reference; exact level for any ``n``).
+  Refused above :data:`MAX_PERMUTATION_N` rows.
+* ``"auto"``: ``"gamma"`` for ``n <= AUTO_EXACT_MAX_N`` and ``alpha >= 0.01``, else ``"nystrom"``.
+
+Every input column is z-scored first (constant columns become 0) and each variable gets one Gaussian
+width, by default the median pairwise distance of its z-scored rows (on a random subsample of at most
+:data:`MEDIAN_SUBSAMPLE` rows).
+
+Fast paths for many tests: :func:`hsic_test_many` tests one ``x`` against many ``y`` sharing ``x``'s
+features; :class:`KernelFeatureMap` + :func:`hsic_test_features` let a caller compute features once
+(e.g. of a whole state series) and test row subsets of them (e.g. time-shifted lags).
+
+Examples:
+    >>> import torch
+    >>> from c2l_rl.stats.hsic import hsic_test
+    >>> g = torch.Generator().manual_seed(0)
+    >>> x = torch.randn(3000, 3, generator=g)
+    >>> y = x[:, :1] ** 2 + 2.0 * torch.randn(3000, 1, generator=g)  # uncorrelated but dependent
+    >>> result = hsic_test(x, y, seed=0)
+    >>> result.method, result.reject
+    ('nystrom', True)
+    >>> hsic_test(x, torch.randn(3000, 2, generator=g), seed=0).reject
+    False
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence, Union
+
+import numpy as np
+import torch
+from scipy import stats as _sps
+
+__all__ = [
+    "AUTO_EXACT_MAX_N",
+    "DEFAULT_NUM_FEATURES",
+    "HSICResult",
+    "KernelFeatureMap",
+    "MAX_EXACT_N",
+    "MAX_PERMUTATION_N",
+    "METHODS",
+    "hsic_test",
+    "hsic_test_features",
+    "hsic_test_many",
+]
+
+ArrayLike = Union[torch.Tensor, np.ndarray]
+Bandwidth = Union[str, float, Sequence[float]]
+
+#: Accepted values of ``method``.
+METHODS: tuple[str, ...] = ("auto", "gamma", "nystrom", "rff", "permutation")
+#: Fewest samples any test accepts (the Gamma moments need n > 5; asymptotics need more).
+MIN_SAMPLES = 20
+#: Largest n for the exact Gamma test (O(n^2) time: about 10 s at this size on one thread).
+MAX_EXACT_N = 20_000
+#: Largest n for the permutation test (two n x n float64 Gram matrices are held in memory).
+MAX_PERMUTATION_N = 5_000
+#: ``"auto"`` uses the exact test up to this n (when ``alpha >= AUTO_EXACT_MIN_ALPHA``).
+AUTO_EXACT_MAX_N = 2_000
+#: Below this level the Gamma null is liberal (true level ~1.3x nominal at 0.01), so ``"auto"`` uses Nyström.
+AUTO_EXACT_MIN_ALPHA = 0.01
+#: Default ``num_features``: landmarks for Nyström, feature columns (cos and sin) for RFF.
+DEFAULT_NUM_FEATURES: dict[str, int] = {"nystrom": 100, "rff": 500}
+#: Rows used by the median-heuristic bandwidth.
+MEDIAN_SUBSAMPLE = 1_000
+#: Default number of permutations of ``method="permutation"``.
+DEFAULT_NUM_PERMUTATIONS = 500
+
+_BLOCK_ELEMENTS = 1 << 22  # entries per Gram block of the exact test (32 MB in float64)
+_NYSTROM_RCOND = 1e-6  # landmark-kernel eigenvalues below this fraction of the largest are dropped
+_NULL_NAMES = {
+    "gamma": "gamma",
+    "nystrom": "three_cumulant",
+    "rff": "three_cumulant",
+    "features": "three_cumulant",
+    "permutation": "permutation",
+}
+
+
+@dataclass(frozen=True)
+class HSICResult:
+    """Outcome of one HSIC independence test.
+
+    Attributes:
+        statistic: ``n`` times the biased HSIC estimate of the method's kernel (exact Gram for
+            ``"gamma"``/``"permutation"``, the finite feature kernel for ``"nystrom"``/``"rff"``).
+        p_value: probability under independence of a statistic at least this large.
+        reject: ``p_value <= alpha`` (independence rejected).
+        method: the method that ran (``"auto"`` is resolved), or ``"features"`` for
+            :func:`hsic_test_features`.
+        n: number of samples.
+        alpha: the test level.
+        null_mean: mean of the null distribution of ``statistic``.
+        null_variance: variance of the null distribution of ``statistic``.
+        null: the null approximation: ``"gamma"``, ``"three_cumulant"`` or ``"permutation"``.
+        bandwidth_x: Gaussian width of ``x``'s kernel on z-scored data (``nan`` for precomputed features).
+        bandwidth_y: same for ``y``.
+        num_features: feature columns per side (landmarks / cos-sin columns); ``None`` for exact methods.
+        num_permutations: permutations drawn (``"permutation"`` only).
+    """
+
+    statistic: float
+    p_value: float
+    reject: bool
+    method: str
+    n: int
+    alpha: float
+    null_mean: float
+    null_variance: float
+    null: str
+    bandwidth_x: float = math.nan
+    bandwidth_y: float = math.nan
+    num_features: int | None = None
+    num_permutations: int | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# Input validation
+# --------------------------------------------------------------------------------------------------
+
+
+def _as_matrix(name: str, data: ArrayLike) -> torch.Tensor:
+    """``data`` as a float64 ``[n, d]`` tensor (on its own device), or a clear ``ValueError``."""
+    if isinstance(data, torch.Tensor):
+        t = data.detach()
+    else:
+        try:
+            arr = np.asarray(data)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{name} must be a torch.Tensor or numpy array of numbers; got {type(data).__name__} ({err}).") from err
+        if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+            raise ValueError(f"{name} must hold numbers; got an array of dtype {arr.dtype}.")
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+    if t.is_complex():
+        raise ValueError(f"{name} must be real-valued; got dtype {t.dtype}.")
+    if t.ndim not in (1, 2):
+        raise ValueError(
+            f"{name} must have shape [n] or [n, d]; got shape {tuple(t.shape)}. "
+            f"Flatten the trailing dimensions first, e.g. {name}.reshape({name}.shape[0], -1)."
+        )
+    if t.ndim == 1:
+        t = t[:, None]
+    if t.shape[1] == 0:
+        raise ValueError(f"{name} has shape {tuple(t.shape)}: it needs at least one column.")
+    t = t.to(torch.float64)
+    finite = torch.isfinite(t)
+    if not bool(finite.all()):
+        bad_rows = (~finite).any(dim=1).nonzero().flatten()
+        raise ValueError(
+            f"{name} contains {int((~finite).sum())} NaN/inf entries in {bad_rows.numel()} rows "
+            f"(first: row {int(bad_rows[0])}); drop or impute those rows (in both inputs) before testing."
+        )
+    return t
+
+
+def _check_lengths(x: torch.Tensor, y: torch.Tensor, y_name: str = "y", x_name: str = "x") -> None:
+    if x.shape[0] != y.shape[0]:
+        raise ValueError(
+            f"{x_name} and {y_name} must have the same number of rows (paired samples); got {x.shape[0]} and {y.shape[0]}."
+        )
+    if x.shape[0] < MIN_SAMPLES:
+        raise ValueError(
+            f"HSIC tests need at least {MIN_SAMPLES} paired samples; got n={x.shape[0]}. Collect more data."
+        )
+
+
+def _check_alpha(alpha: float) -> float:
+    if not (isinstance(alpha, (int, float)) and 0.0 < float(alpha) < 1.0):
+        raise ValueError(f"alpha must be a level in (0, 1), e.g. 0.05; got {alpha!r}.")
+    return float(alpha)
+
+
+def _check_one_bandwidth(value) -> str | float:
+    if isinstance(value, str):
+        if value != "median":
+            raise ValueError(f"bandwidth must be 'median' or a positive number; got {value!r}.")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) or not (
+        math.isfinite(value) and value > 0
+    ):
+        raise ValueError(f"bandwidth must be 'median' or a positive finite number; got {value!r}.")
+    return float(value)
+
+
+def _check_bandwidths(bandwidth: Bandwidth) -> tuple[str | float, str | float]:
+    if isinstance(bandwidth, (str, int, float, np.floating, np.integer)):
+        return _check_one_bandwidth(bandwidth), _check_one_bandwidth(bandwidth)
+    if isinstance(bandwidth, Sequence) and len(bandwidth) == 2:
+        return _check_one_bandwidth(bandwidth[0]), _check_one_bandwidth(bandwidth[1])
+    raise ValueError(
+        f"bandwidth must be 'median', a positive number, or a pair (bandwidth_x, bandwidth_y); got {bandwidth!r}."
+    )
+
+
+def _check_positive_int(name: str, value, *, even: bool = False) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer; got {value!r}.")
+    if even and value % 2:
+        raise ValueError(f"{name} must be even for random Fourier features (cos and sin pairs); got {value}.")
+    return int(value)
+
+
+def _check_seed(seed) -> None:
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise ValueError(f"seed must be None or a non-negative integer; got {seed!r}.")
+
+
+def _spawn_seeds(seed: int | None, count: int) -> list[int]:
+    """``count`` independent 63-bit seeds derived from ``seed`` (fresh OS entropy when ``None``)."""
+    children = np.random.SeedSequence(None if seed is None else int(seed)).spawn(count)
+    return [int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)) for c in children]
+
+
+def _generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+# --------------------------------------------------------------------------------------------------
+# Standardisation, bandwidth, Gaussian kernel
+# --------------------------------------------------------------------------------------------------
+
+
+def _zscore_params(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Column means and scales; constant columns get an infinite scale (they map to 0)."""
+    mean = t.mean(dim=0)
+    std = t.std(dim=0, correction=0)
+    constant = std <= 1e-12 * (1.0 + mean.abs())
+    return mean, torch.where(constant, torch.full_like(std, math.inf), std)
+
+
+def _median_bandwidth(z: torch.Tensor, generator: torch.Generator) -> float:
+    """Median pairwise Euclidean distance of (a random subsample of at most MEDIAN_SUBSAMPLE) rows of ``z``."""
+    n = z.shape[0]
+    if n > MEDIAN_SUBSAMPLE:
+        rows = torch.randperm(n, generator=generator)[:MEDIAN_SUBSAMPLE].to(z.device)
+        z = z[rows]
+    z = z.to(device="cpu", dtype=torch.float64)
+    m = z.shape[0]
+    norms = (z * z).sum(dim=1)
+    sq = torch.addmm(norms[None, :], z, z.T, alpha=-2.0).add_(norms[:, None]).clamp_(min=0.0)
+    pairs = sq.numpy()[np.triu_indices(m, 1)]  # each unordered pair once
+    k = (pairs.size - 1) // 2  # lower median, as torch.median
+    median_sq = float(np.partition(pairs, k)[k])
+    if median_sq <= 1e-12:  # more than half the pairs tie (discrete data): use the distinct pairs
+        positive = pairs[pairs > 1e-12]
+        if positive.size == 0:  # constant data: every width gives the same (constant) features
+            return 1.0
+        k = (positive.size - 1) // 2
+        median_sq = float(np.partition(positive, k)[k])
+    return math.sqrt(median_sq)
+
+
+def _gaussian_gram(a: torch.Tensor, b: torch.Tensor, bandwidth: float) -> torch.Tensor:
+    """``exp(-||a_i - b_j||^2 / (2 bandwidth^2))`` as an ``[len(a), len(b)]`` matrix."""
+    sq = torch.addmm((b * b).sum(dim=1)[None, :], a, b.T, alpha=-2.0)
+    sq.add_((a * a).sum(dim=1, keepdim=True))
+    return sq.clamp_(min=0.0).mul_(-0.5 / bandwidth**2).exp_()
+
+
+# --------------------------------------------------------------------------------------------------
+# Feature maps
+# --------------------------------------------------------------------------------------------------
+
+
+class KernelFeatureMap:
+    """A finite Gaussian-kernel feature map of one variable, fitted once and applied to any rows.
+
+    ``fit`` z-scores the columns, picks the width (median heuristic unless given) and draws the
+    landmarks (Nyström: ``m`` random rows of the fitted data; features ``k(x, Z) K_ZZ^{-1/2}``) or
+    the frequencies (RFF: ``W ~ N(0, I / sigma^2)``, features ``sqrt(2/m) [cos(xW), sin(xW)]``).
+    Under independence the map must be a function of its own variable only: fit the map of ``x``
+    on ``x``-side data and the map of ``y`` on ``y``-side data, with different seeds.
+
+    Examples:
+        >>> import torch
+        >>> from c2l_rl.stats.hsic import KernelFeatureMap
+        >>> states = torch.randn(1000, 4, generator=torch.Generator().manual_seed(0))
+        >>> fmap = KernelFeatureMap.fit(states, kind="nystrom", num_features=50, seed=0)
+        >>> phi = fmap(states[:10])
+        >>> phi.shape[0], phi.shape[1] == fmap.num_features <= 50  # near-singular directions are dropped
+        (10, True)
+    """
+
+    def __init__(
+        self,
+        *,
+        kind: str,
+        mean: torch.Tensor,
+        scale: torch.Tensor,
+        bandwidth: float,
+        basis: torch.Tensor,
+        projection: torch.Tensor | None,
+    ) -> None:
+        self.kind = kind
+        self.mean = mean
+        self.scale = scale
+        self.bandwidth = float(bandwidth)
+        self._basis = basis  # float32 landmarks [m, d] (Nyström) or frequencies [d, m/2] (RFF)
+        self._projection = projection  # float64 K_ZZ^{-1/2} factor [m, r] (Nyström) or None
+
+    @classmethod
+    def fit(
+        cls,
+        data: ArrayLike,
+        *,
+        kind: str = "nystrom",
+        num_features: int | None = None,
+        bandwidth: str | float = "median",
+        seed: int | None = None,
+    ) -> "KernelFeatureMap":
+        """Fit the standardisation, width and random basis on ``data`` ``[n]`` or ``[n, d]``.
+
+        Args:
+            data: samples of the variable (rows).
+            kind: ``"nystrom"`` or ``"rff"``.
+            num_features: landmarks (Nyström; at most ``n``) or feature columns (RFF; even).
+                Defaults to :data:`DEFAULT_NUM_FEATURES` (Nyström capped at ``n``).
+            bandwidth: ``"median"`` or a positive width on the z-scored scale.
+            seed: seeds the median subsample and the landmarks / frequencies.
+        """
+        return cls._fit(_as_matrix("data", data), kind=kind, num_features=num_features, bandwidth=bandwidth, seed=seed)
+
+    @classmethod
+    def _fit(cls, t: torch.Tensor, *, kind: str, num_features: int | None, bandwidth, seed: int | None):
+        if kind not in ("nystrom", "rff"):
+            raise ValueError(f"kind must be 'nystrom' or 'rff'; got {kind!r}.")
+        _check_seed(seed)
+        bandwidth = _check_one_bandwidth(bandwidth)
+        n = t.shape[0]
+        if num_features is None:
+            num_features = DEFAULT_NUM_FEATURES[kind]
+            if kind == "nystrom":
+                num_features = min(num_features, n)
+        num_features = _check_positive_int("num_features", num_features, even=(kind == "rff"))
+        if kind == "nystrom" and num_features > n:
+            raise ValueError(
+                f"Nyström needs num_features <= n landmark rows; got num_features={num_features} with n={n}."
+            )
+        generator = _generator(_spawn_seeds(seed, 1)[0])
+        mean, scale = _zscore_params(t)
+        z = (t - mean) / scale
+        width = _median_bandwidth(z, generator) if bandwidth == "median" else float(bandwidth)
+        if kind == "nystrom":
+            rows = torch.randperm(n, generator=generator)[:num_features].to(t.device)
+            landmarks = z[rows]
+            eigval, eigvec = torch.linalg.eigh(_gaussian_gram(landmarks, landmarks, width))
+            keep = eigval > _NYSTROM_RCOND * eigval[-1]
+            projection = eigvec[:, keep] / eigval[keep].sqrt()
+            return cls(kind=kind, mean=mean, scale=scale, bandwidth=width, basis=landmarks.float(), projection=projection)
+        freq = torch.randn(t.shape[1], num_features // 2, generator=generator, dtype=torch.float64).to(t.device)
+        return cls(kind=kind, mean=mean, scale=scale, bandwidth=width, basis=(freq / width).float(), projection=None)
+
+    @property
+    def num_features(self) -> int:
+        """Number of output feature columns."""
+        if self._projection is not None:
+            return int(self._projection.shape[1])
+        return 2 * int(self._basis.shape[1])
+
+    @property
+    def input_dim(self) -> int:
+        return int(self.mean.shape[0])
+
+    def _raw(self, t: torch.Tensor) -> torch.Tensor:
+        """Features before the (Nyström) projection, float32: kernel values or cos/sin columns."""
+        z = ((t - self.mean) / self.scale).float()
+        if self.kind == "nystrom":
+            return _gaussian_gram(z, self._basis, self.bandwidth)
+        proj = z @ self._basis
+        return torch.cat([torch.cos(proj), torch.sin(proj)], dim=1).mul_(math.sqrt(2.0 / (2 * proj.shape[1])))
+
+    def __call__(self, data: ArrayLike) -> torch.Tensor:
+        """Explicit features ``[n, num_features]`` (float32) of ``data`` ``[n]`` or ``[n, d]``."""
+        t = _as_matrix("data", data)
+        if t.shape[1] != self.input_dim:
+            raise ValueError(f"data must have {self.input_dim} columns like the fitted data; got {t.shape[1]}.")
+        raw = self._raw(t)
+        if self._projection is None:
+            return raw
+        return raw @ self._projection.to(raw.dtype)
+
+
+@dataclass
+class _CentredFeatures:
+    """Column-centred raw features and the spectrum summaries of their (projected) covariance."""
+
+    raw: torch.Tensor  # [n, p] centred
+    projection: torch.Tensor | None  # [p, r] float64 or None
+    traces: tuple[float, float, float]  # tr C, tr C^2, tr C^3 of the [r, r] covariance C
+
+
+def _centre(raw: torch.Tensor, projection: torch.Tensor | None) -> _CentredFeatures:
+    n = raw.shape[0]
+    raw = raw - raw.mean(dim=0, keepdim=True)
+    cov = (raw.T @ raw).double() / n
+    if projection is not None:
+        cov = projection.T @ cov @ projection
+    cov2 = cov @ cov
+    traces = (float(torch.diagonal(cov).sum()), float((cov * cov).sum()), float((cov2 * cov).sum()))
+    return _CentredFeatures(raw, projection, traces)
+
+
+def _cross_statistic(fx: _CentredFeatures, fy: _CentredFeatures) -> float:
+    """``n ||C_xy||_F^2`` with ``C_xy = Phi_c^T Psi_c / n``."""
+    n = fx.raw.shape[0]
+    cross = (fx.raw.T @ fy.raw.to(fx.raw.dtype)).double() / n
+    if fx.projection is not None:
+        cross = fx.projection.T @ cross
+    if fy.projection is not None:
+        cross = cross @ fy.projection
+    return n * float((cross * cross).sum())
+
+
+def _three_cumulant_result(stat: float, fx: _CentredFeatures, fy: _CentredFeatures, n: int) -> tuple[float, float, float]:
+    """p-value, null mean and null variance of ``stat`` under ``sum lambda_p eta_q chi2_1``.
+
+    The cumulants of the mixture are ``kappa_r = 2^(r-1) (r-1)! tr(C_x^r) tr(C_y^r)``; the factor
+    ``n / (n - 1)`` per order makes the mean equal the exact permutation mean of the statistic.
+    ``a + b chi2_nu`` with the same three cumulants has ``b = kappa_3 / (4 kappa_2)``,
+    ``nu = 8 kappa_2^3 / kappa_3^2`` and ``a = kappa_1 - b nu``.
+    """
+    c = n / (n - 1.0)
+    k1 = c * fx.traces[0] * fy.traces[0]
+    k2 = 2.0 * c**2 * fx.traces[1] * fy.traces[1]
+    k3 = 8.0 * c**3 * fx.traces[2] * fy.traces[2]
+    if not (k2 > 0.0 and k3 > 0.0):  # a constant variable: no variation, no evidence of dependence
+        return 1.0, k1, max(k2, 0.0)
+    b = k3 / (4.0 * k2)
+    nu = 8.0 * k2**3 / k3**2
+    a = k1 - b * nu
+    return float(_sps.chi2.sf((stat - a) / b, nu)), k1, k2
+
+
+# --------------------------------------------------------------------------------------------------
+# Exact tests
+# --------------------------------------------------------------------------------------------------
+
+
+def _row_blocks(n: int) -> list[tuple[int, int]]:
+    rows = max(1, min(n, _BLOCK_ELEMENTS // n))
+    return [(s, min(s + rows, n)) for s in range(0, n, rows)]
+
+
+def _exact_gamma(zx: torch.Tensor, zy: torch.Tensor, bx: float, by: float) -> tuple[float, float, float, float]:
+    """Gretton et al. (2008) Gamma test: (statistic, p-value, null mean, null variance).
+
+    Gram matrices are built in row blocks twice (row means first, then the centred sums), so
+    memory stays O(n * block) while time is O(n^2 (dx + dy)).
+    """
+    n = zx.shape[0]
+    blocks = _row_blocks(n)
+    cache = {} if len(blocks) == 1 else None
+    mean_k = torch.empty(n, dtype=torch.float64, device=zx.device)
+    mean_l = torch.empty_like(mean_k)
+    for s, e in blocks:
+        k, l = _gaussian_gram(zx[s:e], zx, bx), _gaussian_gram(zy[s:e], zy, by)
+        mean_k[s:e], mean_l[s:e] = k.mean(dim=1), l.mean(dim=1)
+        if cache is not None:
+            cache[s] = (k, l)
+    grand_k, grand_l = float(mean_k.mean()), float(mean_l.mean())
+    stat_sum, sq_sum, sq_diag = 0.0, 0.0, 0.0
+    for s, e in blocks:
+        k, l = cache.pop(s) if cache is not None else (_gaussian_gram(zx[s:e], zx, bx), _gaussian_gram(zy[s:e], zy, by))
+        k.sub_(mean_k[s:e, None]).sub_(mean_k[None, :]).add_(grand_k)
+        l.sub_(mean_l[s:e, None]).sub_(mean_l[None, :]).add_(grand_l)
+        k.mul_(l)  # (HKH) * (HLH), rows s:e
+        stat_sum += float(k.sum())
+        k.square_()
+        sq_sum += float(k.sum())
+        sq_diag += float(torch.diagonal(k, offset=s).sum())
+        del l
+    stat = stat_sum / n
+    var_hsic = (sq_sum - sq_diag) / 36.0 / (n * (n - 1.0))
+    var_hsic *= 72.0 * (n - 4.0) * (n - 5.0) / (n * (n - 1.0) * (n - 2.0) * (n - 3.0))
+    # mean of off-diagonal kernel entries (the Gaussian kernel's diagonal is 1)
+    mu_x = (n * n * grand_k - n) / (n * (n - 1.0))
+    mu_y = (n * n * grand_l - n) / (n * (n - 1.0))
+    mean_hsic = (1.0 + mu_x * mu_y - mu_x - mu_y) / n
+    null_mean, null_var = n * mean_hsic, n * n * var_hsic
+    if not (null_mean > 0.0 and null_var > 0.0):
+        return stat, 1.0, null_mean, max(null_var, 0.0)
+    shape = mean_hsic**2 / var_hsic
+    scale = n * var_hsic / mean_hsic
+    return stat, float(_sps.gamma.sf(stat, shape, scale=scale)), null_mean, null_var
+
+
+def _centred_gram(z: torch.Tensor, bandwidth: float) -> torch.Tensor:
+    k = _gaussian_gram(z, z, bandwidth)
+    row = k.mean(dim=1)
+    return k.sub_(row[:, None]).sub_(row[None, :]).add_(row.mean())
+
+
+def _exact_permutation(
+    zx: torch.Tensor, zy: torch.Tensor, bx: float, by: float, num_permutations: int, generator: torch.Generator
+) -> tuple[float, float, float, float]:
+    """Exact statistic against ``num_permutations`` permutations of ``y``'s rows."""
+    n = zx.shape[0]
+    kc, lc = _centred_gram(zx, bx), _centred_gram(zy, by)
+    stat = float((kc * lc).sum()) / n
+    null = torch.empty(num_permutations, dtype=torch.float64)
+    for b in range(num_permutations):
+        perm = torch.randperm(n, generator=generator).to(zx.device)
+        null[b] = (kc * lc.index_select(0, perm).index_select(1, perm)).sum() / n
+    exceed = int((null >= stat - 1e-12 * abs(stat)).sum())  # ties count against rejection
+    p_value = (1.0 + exceed) / (1.0 + num_permutations)
+    return stat, p_value, float(null.mean()), float(null.var())
+
+
+# --------------------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------------------
+
+
+def _resolve_method(method: str, n: int, alpha: float) -> str:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}.")
+    if method == "auto":
+        return "gamma" if n <= AUTO_EXACT_MAX_N and alpha >= AUTO_EXACT_MIN_ALPHA else "nystrom"
+    if method == "gamma" and n > MAX_EXACT_N:
+        raise ValueError(
+            f"method='gamma' costs O(n^2) and is limited to n <= {MAX_EXACT_N}; got n={n}. "
+            "Use method='nystrom' (linear in n, same power) or 'auto'."
+        )
+    if method == "permutation" and n > MAX_PERMUTATION_N:
+        raise ValueError(
+            f"method='permutation' holds two n x n matrices and is limited to n <= {MAX_PERMUTATION_N}; got n={n}. "
+            "Use method='nystrom' or 'gamma'."
+        )
+    return method
+
+
+def hsic_test(
+    x: ArrayLike,
+    y: ArrayLike,
+    *,
+    method: str = "auto",
+    alpha: float = 0.05,
+    num_features: int | None = None,
+    bandwidth: Bandwidth = "median",
+    num_permutations: int = DEFAULT_NUM_PERMUTATIONS,
+    seed: int | None = None,
+) -> HSICResult:
+    """Test ``x`` independent of ``y`` with HSIC and Gaussian kernels.
+
+    Args:
+        x: samples ``[n]`` or ``[n, dx]`` (torch tensor or numpy array).
+        y: paired samples ``[n]`` or ``[n, dy]``.
+        method: ``"auto"``, ``"gamma"``, ``"nystrom"``, ``"rff"`` or ``"permutation"`` (module docstring).
+        alpha: level; ``reject`` is ``p_value <= alpha``.
+        num_features: Nyström landmarks (default 100, capped at ``n``) or RFF columns (default 500, even).
+        bandwidth: ``"median"`` (median pairwise distance of the z-scored rows, per variable), a positive
+            width on the z-scored scale for both, or a pair ``(bandwidth_x, bandwidth_y)``.
+        num_permutations: permutations of ``method="permutation"``.
+        seed: makes the test reproducible (subsamples, landmarks, frequencies, permutations).
+            ``None`` draws fresh randomness.
+
+    Returns:
+        An :class:`HSICResult`.
+
+    Raises:
+        ValueError: on NaN/inf, mismatched lengths, fewer than 20 samples, inputs that are not
+            ``[n]``/``[n, d]``, an unknown method, ``n`` above the exact methods' limits, or bad options.
+
+    Examples:
+        >>> import numpy as np
+        >>> from c2l_rl.stats.hsic import hsic_test
+        >>> rng = np.random.default_rng(0)
+        >>> x = rng.laplace(size=(1000, 2))
+        >>> y = 0.3 * x[:, 0] + rng.standard_normal(1000)
+        >>> r = hsic_test(x, y, method="gamma", seed=0)
+        >>> r.method, r.reject, r.p_value < 1e-3
+        ('gamma', True, True)
+    """
+    return hsic_test_many(
+        x, [y], method=method, alpha=alpha, num_features=num_features, bandwidth=bandwidth,
+        num_permutations=num_permutations, seed=seed,
+    )[0]
+
+
+def hsic_test_many(
+    x: ArrayLike,
+    ys: Sequence[ArrayLike],
+    *,
+    method: str = "auto",
+    alpha: float = 0.05,
+    num_features: int | None = None,
+    bandwidth: Bandwidth = "median",
+    num_permutations: int = DEFAULT_NUM_PERMUTATIONS,
+    seed: int | None = None,
+) -> list[HSICResult]:
+    """Test one ``x`` against each of several ``ys`` (same rows), sharing ``x``'s features.
+
+    For the feature methods ``x``'s standardisation, width, features and covariance are computed
+    once, so each extra ``y`` costs about two thirds of a single test. ``hsic_test_many(x, [y], seed=s)[0]``
+    equals ``hsic_test(x, y, seed=s)``. Arguments as in :func:`hsic_test`; no multiple-testing
+    correction is applied.
+
+    Examples:
+        >>> import torch
+        >>> from c2l_rl.stats.hsic import hsic_test_many
+        >>> g = torch.Generator().manual_seed(1)
+        >>> x = torch.randn(5000, 3, generator=g)
+        >>> ys = [torch.randn(5000, 2, generator=g), x[:, :2].abs() + torch.randn(5000, 2, generator=g)]
+        >>> [r.reject for r in hsic_test_many(x, ys, seed=0)]
+        [False, True]
+    """
+    if isinstance(ys, (torch.Tensor, np.ndarray)) or not isinstance(ys, Sequence) or len(ys) == 0:
+        raise ValueError("ys must be a non-empty list of arrays (one per test); for one y call hsic_test(x, y).")
+    x_mat = _as_matrix("x", x)
+    y_mats = [_as_matrix("y" if len(ys) == 1 else f"ys[{i}]", y) for i, y in enumerate(ys)]
+    for i, y_mat in enumerate(y_mats):
+        _check_lengths(x_mat, y_mat, "y" if len(ys) == 1 else f"ys[{i}]")
+    y_mats = [y_mat.to(x_mat.device) for y_mat in y_mats]
+    alpha = _check_alpha(alpha)
+    bw_x, bw_y = _check_bandwidths(bandwidth)
+    _check_seed(seed)
+    n = x_mat.shape[0]
+    method = _resolve_method(method, n, alpha)
+    seeds = _spawn_seeds(seed, 2 + len(y_mats))  # x, permutations, then one per y
+
+    if method in ("nystrom", "rff"):
+        fx_map = KernelFeatureMap._fit(x_mat, kind=method, num_features=num_features, bandwidth=bw_x, seed=seeds[0])
+        fx = _centre(fx_map._raw(x_mat), fx_map._projection)
+        results = []
+        for y_mat, y_seed in zip(y_mats, seeds[2:]):
+            fy_map = KernelFeatureMap._fit(y_mat, kind=method, num_features=num_features, bandwidth=bw_y, seed=y_seed)
+            fy = _centre(fy_map._raw(y_mat), fy_map._projection)
+            stat = _cross_statistic(fx, fy)
+            p_value, null_mean, null_var = _three_cumulant_result(stat, fx, fy, n)
+            results.append(
+                HSICResult(
+                    statistic=stat, p_value=p_value, reject=p_value <= alpha, method=method, n=n, alpha=alpha,
+                    null_mean=null_mean, null_variance=null_var, null=_NULL_NAMES[method],
+                    bandwidth_x=fx_map.bandwidth, bandwidth_y=fy_map.bandwidth, num_features=fx_map.num_features,
+                )
+            )
+        return results
+
+    if num_features is not None:
+        raise ValueError(f"num_features applies to 'nystrom'/'rff' only; method={method!r} uses exact Gram matrices.")
+    if method == "permutation":
+        num_permutations = _check_positive_int("num_permutations", num_permutations)
+    zx = (x_mat - x_mat.mean(0)) / _zscore_params(x_mat)[1]
+    sx = _median_bandwidth(zx, _generator(seeds[0])) if bw_x == "median" else bw_x
+    results = []
+    for y_mat, y_seed in zip(y_mats, seeds[2:]):
+        zy = (y_mat - y_mat.mean(0)) / _zscore_params(y_mat)[1]
+        sy = _median_bandwidth(zy, _generator(y_seed)) if bw_y == "median" else bw_y
+        if method == "gamma":
+            stat, p_value, null_mean, null_var = _exact_gamma(zx, zy, sx, sy)
+            n_perm = None
+        else:
+            stat, p_value, null_mean, null_var = _exact_permutation(
+                zx, zy, sx, sy, num_permutations, _generator(seeds[1])
+            )
+            n_perm = num_permutations
+        results.append(
+            HSICResult(
+                statistic=stat, p_value=p_value, reject=p_value <= alpha, method=method, n=n, alpha=alpha,
+                null_mean=null_mean, null_variance=null_var, null=_NULL_NAMES[method],
+                bandwidth_x=sx, bandwidth_y=sy, num_permutations=n_perm,
+            )
+        )
+    return results
+
+
+def _as_features(name: str, data: ArrayLike) -> torch.Tensor:
+    t = data.detach() if isinstance(data, torch.Tensor) else None
+    if t is None or t.dtype not in (torch.float32, torch.float64) or t.ndim != 2:
+        t = _as_matrix(name, data).float()  # validates and explains
+    elif not bool(torch.isfinite(t).all()):
+        _as_matrix(name, t)  # raises the NaN/inf message
+    return t
+
+
+def hsic_test_features(phi: ArrayLike, psi: ArrayLike, *, alpha: float = 0.05) -> HSICResult:
+    """HSIC test from precomputed feature matrices ``phi`` ``[n, p]`` of x and ``psi`` ``[n, q]`` of y.
+
+    Statistic ``n ||Phi_c^T Psi_c / n||_F^2`` (columns centred here) with the three-cumulant null.
+    Typical use: fit a :class:`KernelFeatureMap` on a whole state series once, evaluate it once,
+    and pass row subsets (e.g. ``psi_all[t - k]`` for each lag ``k``). Each map must be a function of
+    its own variable only (see :class:`KernelFeatureMap`), otherwise the null does not hold.
+
+    Examples:
+        >>> import torch
+        >>> from c2l_rl.stats.hsic import KernelFeatureMap, hsic_test_features
+        >>> g = torch.Generator().manual_seed(0)
+        >>> s = torch.randn(4001, 3, generator=g)                       # a series
+        >>> r = s[:-1, :1] ** 2 + torch.randn(4000, 1, generator=g)     # depends on s[t], not s[t+1]
+        >>> psi_all = KernelFeatureMap.fit(s, seed=1)(s)                # features of the series, once
+        >>> phi = KernelFeatureMap.fit(r, seed=2)(r)
+        >>> hsic_test_features(phi, psi_all[:-1]).reject, hsic_test_features(phi, psi_all[1:]).reject
+        (True, False)
+    """
+    alpha = _check_alpha(alpha)
+    phi_t, psi_t = _as_features("phi", phi), _as_features("psi", psi)
+    _check_lengths(phi_t, psi_t, "psi", "phi")
+    n = phi_t.shape[0]
+    dtype = torch.promote_types(phi_t.dtype, psi_t.dtype)
+    fx = _centre(phi_t.to(dtype), None)
+    fy = _centre(psi_t.to(device=phi_t.device, dtype=dtype), None)
+    stat = _cross_statistic(fx, fy)
+    p_value, null_mean, null_var = _three_cumulant_result(stat, fx, fy, n)
+    return HSICResult(
+        statistic=stat, p_value=p_value, reject=p_value <= alpha, method="features", n=n, alpha=alpha,
+        null_mean=null_mean, null_variance=null_var, null="three_cumulant",
+        num_features=int(phi_t.shape[1]),
+    )

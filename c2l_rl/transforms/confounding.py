@@ -1,0 +1,492 @@
+"""``ConfoundingNoise``: k-TCN confounding of a demonstrator's actions, as a TorchRL transform.
+
+The demonstrator commands
+
+    ``a_t = pi(s_t) + sum_{j=0}^{d-1} c_j u_{t-j} + e_t``
+
+where the confounders ``u_t`` are drawn i.i.d. every step and each one persists
+for ``d`` actions (``d = 2`` is the TCN model of Swamy et al. 2022), and ``e_t``
+is optional independent action noise. The env then executes the action clipped
+to its bounds. Every step records, at the root of the step's tensordict (the
+same row as ``"observation"`` ``s_t``):
+
+==========================  ==================================================
+``"action"``                commanded action ``a_t`` (before clipping)
+``"executed_action"``       ``a_t`` clipped to the action bounds (what the
+                            simulator executed)
+``"expert_action"``         the clean policy action ``pi(s_t)``
+``"confounder"``            ``u_t`` (``[..., 1]``, or ``[..., da]`` when
+                            ``shared=False``)
+``"confounding_noise"``     ``sum_j c_j u_{t-j} + e_t``
+``"confounder_history"``    ``[u_t, u_{t-1}, ..., u_{t-d+1}]`` (``[..., d, 1]``)
+==========================  ==================================================
+
+How it works (TorchRL passes a *clone* of the root tensordict through the
+inverse transforms, so an inverse transform alone cannot change the
+``"action"`` a collector stores):
+
+* **pre-drawn noise as env state.** At reset and after every step the transform
+  draws the next confounder and writes the history and the noise of the
+  *upcoming* action into the observation (``confounder_history`` and
+  ``confounding_noise`` are also declared in the state spec, like
+  :class:`~torchrl.envs.StepCounter`'s count). So at time ``t`` the root
+  already holds ``u_t`` and the noise of ``a_t``; the history survives partial
+  resets (only the reset rows get a fresh one), batched envs and replay
+  buffers. A fresh history holds ``d`` i.i.d. draws: ``u_0`` and the
+  pre-episode ``u_{-1}, ..., u_{-(d-1)}``, so the noise is stationary from
+  ``t = 0``.
+* **the step sends** ``clip(pi(s_t) + noise_t)`` to the wrapped env.
+* **the stored row is rewritten** with ``expert_action``, ``action`` (commanded)
+  and ``executed_action``. When the transform is the env's own transform
+  (``TransformedEnv(env, ConfoundingNoise(...), auto_unwrap=False)``; the
+  ``auto_unwrap=False`` matters when ``env`` is itself a ``TransformedEnv``,
+  as :func:`c2l_rl.make_env` returns, since TorchRL otherwise merges the two
+  into one :class:`~torchrl.envs.Compose`), it overrides :meth:`inv` to write
+  them into the very tensordict handed to :meth:`~torchrl.envs.EnvBase.step`
+  (which ``step`` modifies in place anyway): ``env.step``, every
+  ``env.rollout`` mode and every collector record them. Inside a ``Compose``
+  it falls back on the post-step hook that
+  :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset` runs: collectors and
+  ``rollout(break_when_any_done=True)`` record them, a bare ``env.step`` and
+  the last step of ``rollout(break_when_any_done=False)`` do not (it warns
+  once). :func:`c2l_rl.data.demonstrations.make_confounded_env` builds the
+  direct placement.
+
+Placement with batched envs: put the transform on the **outer** env,
+``TransformedEnv(ParallelEnv(n, make_env_fn), ConfoundingNoise(...))`` (batched
+history, partial resets). Inside a ``SerialEnv``/``ParallelEnv`` worker it
+could not rewrite the parent's stored row, so the batched env refuses it at
+construction with an error that says so. Each worker of a
+``MultiSyncCollector`` runs its own collector, so there a confounded env built
+by the env factory works (give each factory its own ``seed``).
+
+Offline (a replay buffer, or calling the transform on a tensordict) the
+transform is the identity: the confounding is part of the recorded data and is
+never re-drawn, so sampled batches keep every recorded key unchanged.
+
+Seeding: ``TransformedEnv.set_seed`` seeds the wrapped env only; the
+confounders have their own generator, set by ``seed`` or :meth:`set_seed`
+(``seed=None`` draws one from torch's global generator, so
+``torch.manual_seed`` makes it reproducible).
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Compose, Transform
+
+from c2l_rl.noise import sample_noise, validate_distribution
+
+__all__ = [
+    "ConfoundingNoise",
+    "CONFOUNDER_KEY",
+    "CONFOUNDER_HISTORY_KEY",
+    "CONFOUNDING_NOISE_KEY",
+    "EXECUTED_ACTION_KEY",
+    "EXPERT_ACTION_KEY",
+]
+
+EXPERT_ACTION_KEY = "expert_action"
+EXECUTED_ACTION_KEY = "executed_action"
+CONFOUNDER_KEY = "confounder"
+CONFOUNDING_NOISE_KEY = "confounding_noise"
+CONFOUNDER_HISTORY_KEY = "confounder_history"
+
+# Tag mixed into the seed so that the confounder stream never equals an env's
+# ``default_rng(seed)`` stream when both are given the same integer seed.
+_STREAM_TAG = 0xC0F0
+
+
+def _finite_nonnegative(name: str, value) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number >= 0, got {value!r}.") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value}.")
+    return value
+
+
+class ConfoundingNoise(Transform):
+    """Adds k-TCN confounding noise to the actions and records it (see the module docstring).
+
+    Args:
+        duration: ``d >= 1``, the number of consecutive actions each confounder
+            acts on (``d = 2``: Swamy et al.'s TCN; the paper's default is 3).
+
+    Keyword Args:
+        distribution: distribution of ``u`` (one of :data:`c2l_rl.noise.DISTRIBUTIONS`).
+        scale: standard deviation of ``u`` (with ``standardize=True``).
+        weights: the coefficients ``c_0, ..., c_{d-1}`` (default all ones).
+            Swamy et al.'s LunarLander noise ``0.1 u_t + 8 u_{t-1}`` is
+            ``duration=2, weights=(0.1, 8.0), scale=0.5``.
+        distribution_params: shape parameters overriding
+            :data:`c2l_rl.noise.DEFAULT_SHAPE_PARAMS`.
+        action_noise_scale: standard deviation of the independent noise ``e_t``
+            (0 turns it off).
+        action_noise_distribution: distribution of ``e_t``.
+        standardize: centre and scale both distributions to mean 0, variance 1
+            before multiplying by the scales.
+        shared: one confounder shared by all action dimensions (default), or one
+            per dimension.
+        seed: seed of the confounder generator (a non-negative int, or ``None``).
+        action_key: the env's action key.
+
+    Raises:
+        ValueError: for ``duration < 1``, an unknown distribution, a negative or
+            non-finite scale, weights of the wrong length or non-finite weights.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from c2l_rl import make_env, ConfoundingNoise
+        >>> base = make_env("Linear", seed=0)
+        >>> cn = ConfoundingNoise(3, distribution="laplace", scale=0.5, seed=0)
+        >>> env = TransformedEnv(base, cn, auto_unwrap=False)
+        >>> td = env.rollout(5, base.base_env.expert_policy())
+        >>> td["confounder_history"].shape
+        torch.Size([5, 3, 1])
+        >>> bool(torch.allclose(td["action"] - td["expert_action"], td["confounding_noise"]))
+        True
+        >>> bool((td["executed_action"] == td["action"]).all())  # the Linear env is unbounded
+        True
+    """
+
+    def __init__(
+        self,
+        duration: int = 2,
+        *,
+        distribution: str = "normal",
+        scale: float = 1.0,
+        weights: Sequence[float] | None = None,
+        distribution_params: dict | None = None,
+        action_noise_scale: float = 0.0,
+        action_noise_distribution: str = "normal",
+        action_noise_params: dict | None = None,
+        standardize: bool = True,
+        shared: bool = True,
+        seed: int | None = None,
+        action_key: str = "action",
+    ):
+        if isinstance(duration, bool) or not isinstance(duration, (int, np.integer)) or duration < 1:
+            raise ValueError(
+                f"duration must be an integer >= 1 (the number of actions a confounder acts on), got {duration!r}."
+            )
+        duration = int(duration)
+        if not isinstance(distribution, str):
+            raise ValueError(f"distribution must be a string, got {distribution!r}.")
+        self._dist_params = validate_distribution(distribution, distribution_params)
+        if not isinstance(action_noise_distribution, str):
+            raise ValueError(f"action_noise_distribution must be a string, got {action_noise_distribution!r}.")
+        self._action_noise_params = validate_distribution(action_noise_distribution, action_noise_params)
+        scale = _finite_nonnegative("scale", scale)
+        action_noise_scale = _finite_nonnegative("action_noise_scale", action_noise_scale)
+        if weights is None:
+            weights = [1.0] * duration
+        try:
+            weights = [float(w) for w in weights]
+        except (TypeError, ValueError):
+            raise ValueError(f"weights must be a sequence of {duration} numbers, got {weights!r}.") from None
+        if len(weights) != duration:
+            raise ValueError(
+                f"weights must have one coefficient per lag of the confounder, i.e. length duration={duration}; "
+                f"got {len(weights)} ({weights}). Pass weights=None for all ones."
+            )
+        if not all(math.isfinite(w) for w in weights):
+            raise ValueError(f"weights must be finite, got {weights}.")
+        super().__init__(in_keys=[], out_keys=[])
+        self.duration = duration
+        self.distribution = distribution
+        self.scale = scale
+        self.weights = tuple(weights)
+        self.action_noise_scale = action_noise_scale
+        self.action_noise_distribution = action_noise_distribution
+        self.standardize = bool(standardize)
+        self.shared = bool(shared)
+        self.action_key = action_key
+        self._weights = torch.tensor(weights, dtype=torch.float32)
+        self._bounds: tuple | None | bool = False  # False: not looked up yet
+        self._pending_commanded = None
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------ config / seeding
+    @property
+    def config(self) -> dict:
+        """The constructor arguments (without ``seed``), e.g. for a dataset's metadata."""
+        return {
+            "duration": self.duration,
+            "distribution": self.distribution,
+            "scale": self.scale,
+            "weights": list(self.weights),
+            "distribution_params": dict(self._dist_params),
+            "action_noise_scale": self.action_noise_scale,
+            "action_noise_distribution": self.action_noise_distribution,
+            "action_noise_params": dict(self._action_noise_params),
+            "standardize": self.standardize,
+            "shared": self.shared,
+            "action_key": self.action_key,
+        }
+
+    def set_seed(self, seed: int | None) -> None:
+        """Reseeds the confounder generator (``None``: a seed drawn from torch's global generator)."""
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, ()).item())
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}.")
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), _STREAM_TAG]))
+
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        self._bounds = False
+
+    def reset_parent(self) -> None:
+        super().reset_parent()
+        self._bounds = False
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(duration={self.duration}, distribution={self.distribution!r}, "
+            f"scale={self.scale}, weights={list(self.weights)}, action_noise_scale={self.action_noise_scale}, "
+            f"shared={self.shared}, seed={self.seed})"
+        )
+
+    # ------------------------------------------------------------------ drawing
+    def _confounder_dim(self, action_dim: int) -> int:
+        return 1 if self.shared else action_dim
+
+    def _draw(self, shape, distribution, params, scale) -> torch.Tensor:
+        x = sample_noise(self._rng, distribution, tuple(shape), standardize=self.standardize, params=params)
+        return torch.from_numpy(x * scale).to(torch.float32)
+
+    def _draw_confounders(self, shape) -> torch.Tensor:
+        if self.scale == 0:
+            return torch.zeros(tuple(shape), dtype=torch.float32)
+        return self._draw(shape, self.distribution, self._dist_params, self.scale)
+
+    def _noise_from_history(self, history: torch.Tensor, action_dim: int) -> torch.Tensor:
+        """``sum_j c_j u_{t-j}`` (broadcast to the action dims) plus fresh ``e_t``."""
+        weights = self._weights.to(history.device)
+        noise = (history * weights.view(-1, 1)).sum(-2)
+        noise = noise.expand(*noise.shape[:-1], action_dim)
+        if self.action_noise_scale > 0:
+            e = self._draw(noise.shape, self.action_noise_distribution, self._action_noise_params,
+                           self.action_noise_scale).to(noise.device)
+            return noise + e
+        return noise.clone()
+
+    # ---------------------------------------------------------------- env specs
+    def _action_spec(self):
+        spec = self.parent.full_action_spec[self.action_key]
+        if spec.ndim < 1:
+            raise ValueError(
+                f"ConfoundingNoise needs a vector action of shape [*batch, action_dim]; "
+                f"the env's {self.action_key!r} spec has shape {tuple(spec.shape)}."
+            )
+        return spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._warn_if_composed()
+        action_spec = self._action_spec()
+        batch = observation_spec.shape
+        action_dim = action_spec.shape[-1]
+        m = self._confounder_dim(action_dim)
+        device = observation_spec.device
+        observation_spec[CONFOUNDER_KEY] = Unbounded(shape=(*batch, m), dtype=torch.float32, device=device)
+        observation_spec[CONFOUNDING_NOISE_KEY] = Unbounded(
+            shape=(*batch, action_dim), dtype=torch.float32, device=device
+        )
+        observation_spec[CONFOUNDER_HISTORY_KEY] = Unbounded(
+            shape=(*batch, self.duration, m), dtype=torch.float32, device=device
+        )
+        return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        input_spec = input_spec.clone()
+        if input_spec["full_state_spec"] is None:
+            input_spec["full_state_spec"] = Composite(shape=input_spec.shape, device=input_spec.device)
+        action_spec = input_spec["full_action_spec"][self.action_key]
+        batch = input_spec.shape
+        action_dim = action_spec.shape[-1]
+        m = self._confounder_dim(action_dim)
+        state = input_spec["full_state_spec"]
+        state[CONFOUNDER_HISTORY_KEY] = Unbounded(
+            shape=(*batch, self.duration, m), dtype=torch.float32, device=input_spec.device
+        )
+        state[CONFOUNDING_NOISE_KEY] = Unbounded(
+            shape=(*batch, action_dim), dtype=torch.float32, device=input_spec.device
+        )
+        return input_spec
+
+    def transform_fake_tensordict(self, fake_tensordict: TensorDictBase) -> TensorDictBase:
+        # The recorded actions live at the root only (they are not observations).
+        action = fake_tensordict.get(self.action_key)
+        fake_tensordict.set(EXPERT_ACTION_KEY, torch.zeros_like(action))
+        fake_tensordict.set(EXECUTED_ACTION_KEY, torch.zeros_like(action))
+        return fake_tensordict
+
+    def _check_batched_worker_compat(self) -> None:
+        raise RuntimeError(
+            "ConfoundingNoise cannot live inside a SerialEnv/ParallelEnv worker: it rewrites the stored "
+            "'action' (commanded), 'expert_action' and 'executed_action' of each step, and a batched env "
+            "only returns the worker's ('next', ...) entries to the parent. Put it on the OUTER env instead, "
+            "e.g. TransformedEnv(ParallelEnv(n, make_env_fn), ConfoundingNoise(...)) (the confounder history "
+            "is batched and partial resets are handled there)."
+        )
+
+    # ------------------------------------------------------------------ helpers
+    def _env(self) -> EnvBase | None:
+        """The env this transform is attached to, or None offline (no env, replay buffer)."""
+        ref = self.__dict__.get("_container")
+        container = ref() if ref is not None else None
+        while isinstance(container, Compose):
+            ref = container.__dict__.get("_container")
+            container = ref() if ref is not None else None
+        return container if isinstance(container, EnvBase) else None
+
+    def _is_direct(self) -> bool:
+        ref = self.__dict__.get("_container")
+        return ref is not None and isinstance(ref(), EnvBase)
+
+    def _warn_if_composed(self) -> None:
+        if self._is_direct() or self._env() is None or self.__dict__.get("_warned_composed"):
+            return
+        self._warned_composed = True
+        warnings.warn(
+            "ConfoundingNoise sits inside a Compose (e.g. after env.append_transform or a nested "
+            "TransformedEnv that was auto-unwrapped): it then records 'action'/'expert_action'/"
+            "'executed_action' only through step_and_maybe_reset (collectors, rollout with "
+            "break_when_any_done=True), not in a bare env.step() nor in the last step of "
+            "rollout(break_when_any_done=False). Make it the env's own transform to record them "
+            "everywhere: TransformedEnv(env, ConfoundingNoise(...), auto_unwrap=False), or use "
+            "c2l_rl.data.demonstrations.make_confounded_env.",
+            UserWarning,
+            stacklevel=2,
+        )
+
+    def _clip(self, commanded: torch.Tensor) -> torch.Tensor:
+        if self._bounds is False:
+            spec = self._action_spec()
+            if isinstance(spec, Bounded):
+                self._bounds = (spec.space.low.to(commanded.device), spec.space.high.to(commanded.device))
+            else:
+                self._bounds = None
+        if self._bounds is None:
+            return commanded.clone()
+        low, high = self._bounds
+        return torch.clamp(commanded, low, high)
+
+    def _noise_for_step(self, tensordict: TensorDictBase) -> torch.Tensor:
+        noise = tensordict.get(CONFOUNDING_NOISE_KEY, None)
+        if noise is None:
+            raise RuntimeError(
+                f"ConfoundingNoise: no {CONFOUNDING_NOISE_KEY!r} in the tensordict passed to step(). "
+                "Reset the env first (env.reset()) and step from the tensordict it returns (or the "
+                "one step_mdp / step_and_maybe_reset returns)."
+            )
+        return noise
+
+    def _record(self, root: TensorDictBase) -> torch.Tensor:
+        """Writes expert / commanded / executed actions into ``root``; returns the executed action."""
+        policy_action = root.get(self.action_key)
+        commanded = policy_action + self._noise_for_step(root)
+        executed = self._clip(commanded)
+        root.set(EXPERT_ACTION_KEY, policy_action)
+        root.set(self.action_key, commanded)
+        root.set(EXECUTED_ACTION_KEY, executed)
+        return executed
+
+    # ------------------------------------------------------------- env hooks
+    def inv(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Called by TransformedEnv._step with the caller's own tensordict when this
+        # transform is the env's transform: record there, then hand a shallow copy
+        # carrying the executed action to the wrapped env.
+        if self._env() is None:
+            return tensordict
+        executed = self._record(tensordict)
+        self._pending_commanded = tensordict.get(self.action_key)
+        out = tensordict.clone(False)
+        out.set(self.action_key, executed)
+        return out
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Inside a Compose: ``tensordict`` is already a copy; send clip(action + noise).
+        if self._env() is None:
+            return tensordict
+        commanded = tensordict.get(self.action_key) + self._noise_for_step(tensordict)
+        tensordict.set(self.action_key, self._clip(commanded))
+        return tensordict
+
+    def _post_step_mdp_hooks(self, tensordict: TensorDictBase, tensordict_: TensorDictBase):
+        pending, self._pending_commanded = self._pending_commanded, None
+        if pending is not None and tensordict.get(self.action_key, None) is pending:
+            return tensordict, tensordict_  # already recorded by inv() in this very tensordict
+        self._record(tensordict)
+        return tensordict, tensordict_
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch = tensordict_reset.batch_size
+        action_dim = self.parent.full_action_spec[self.action_key].shape[-1]
+        m = self._confounder_dim(action_dim)
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        history = tensordict.get(CONFOUNDER_HISTORY_KEY, None) if tensordict is not None else None
+        noise = tensordict.get(CONFOUNDING_NOISE_KEY, None) if tensordict is not None else None
+        mask = None
+        if reset is not None and len(batch) > 0:
+            mask = reset.reshape(*batch, -1).any(-1)
+            if bool(mask.all()):
+                mask = None
+        if mask is None or history is None or noise is None:
+            history = self._draw_confounders((*batch, self.duration, m)).to(tensordict_reset.device)
+            noise = self._noise_from_history(history, action_dim)
+        else:
+            history, noise = history.clone(), noise.clone()
+            n = int(mask.sum())
+            if n:
+                fresh = self._draw_confounders((n, self.duration, m)).to(history.device)
+                history[mask] = fresh
+                noise[mask] = self._noise_from_history(fresh, action_dim)
+        tensordict_reset.set(CONFOUNDER_HISTORY_KEY, history)
+        tensordict_reset.set(CONFOUNDER_KEY, history[..., 0, :].clone())
+        tensordict_reset.set(CONFOUNDING_NOISE_KEY, noise)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        history = tensordict.get(CONFOUNDER_HISTORY_KEY, None)
+        if history is None:
+            raise RuntimeError(
+                f"ConfoundingNoise: no {CONFOUNDER_HISTORY_KEY!r} in the tensordict passed to step(); "
+                "reset the env first."
+            )
+        m = history.shape[-1]
+        action_dim = tensordict.get(self.action_key).shape[-1]
+        u = self._draw_confounders((*history.shape[:-2], m)).to(history.device)
+        new_history = torch.cat([u.unsqueeze(-2), history[..., :-1, :]], dim=-2)
+        noise = self._noise_from_history(new_history, action_dim)
+        stepped = tensordict.get("_step", None)
+        if stepped is not None and not bool(stepped.all()):
+            # rows that did not step keep their pending noise
+            keep = ~stepped.reshape(history.shape[:-2])
+            new_history[keep] = history[keep]
+            noise[keep] = tensordict.get(CONFOUNDING_NOISE_KEY)[keep]
+        next_tensordict.set(CONFOUNDER_HISTORY_KEY, new_history)
+        next_tensordict.set(CONFOUNDER_KEY, new_history[..., 0, :].clone())
+        next_tensordict.set(CONFOUNDING_NOISE_KEY, noise)
+        return next_tensordict
+
+    # ---------------------------------------------------------------- offline
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline use (replay buffer, recorded data): the identity.
+
+        The confounding is part of the recorded data (``action``,
+        ``expert_action``, ``confounding_noise``, ...); it is never re-drawn,
+        so sampled batches come back unchanged.
+        """
+        return tensordict

@@ -1,0 +1,33 @@
+# SAC expert for AntBullet (AntBulletEnv-v0).
+# rl-zoo-like settings (lr 7.3e-4, gamma 0.98, tau 0.02, 1 update per env step) on 256x256 MLPs.
+env_name: AntBullet
+seed: 0
+eval_seed: 10000          # eval episodes are seeded eval_seed, eval_seed+1, ...
+total_frames: 1000000
+max_episode_steps: 1000
+init_random_frames: 10000 # uniform-random warm-up before the first update
+frames_per_batch: 8       # collector batch; utd_ratio * frames_per_batch updates follow each batch
+utd_ratio: 1.0
+batch_size: 256
+buffer_size: 300000
+gamma: 0.98
+tau: 0.02
+lr: 7.3e-4
+alpha_init: 1.0
+target_entropy: auto
+loss_function: l2
+actor_hidden_sizes: [256, 256]
+critic_hidden_sizes: [256, 256]
+activation: relu
+scale_init: 1.0           # NormalParamExtractor biased softplus: scale = 1.0 at zero pre-activation
+scale_lb: 1.0e-4
+eval_every: 10000
+eval_episodes: 5
+checkpoint_every: 20000
+save_buffer: true
+resume_refill_frames: 10000
+export_on_improve: true
+log_every: 1000
+progress_interval_s: 60
+fused_adam: true
+matmul_precision: highest # "medium" lets oneDNN use bf16 (AMX) inside fp32 matmuls: ~8% faster, less exact

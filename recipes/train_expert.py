@@ -1,0 +1,333 @@
+"""Trains a SAC expert for one benchmark env with TorchRL, resumably, and exports the best actor.
+
+Usage::
+
+    python recipes/train_expert.py --env HalfCheetahBullet                 # fresh run (runs/<env>/)
+    python recipes/train_expert.py --env HalfCheetahBullet --resume        # continue from the checkpoint
+    python recipes/train_expert.py --env HalfCheetahBullet --resume --total-frames 400000
+    python recipes/train_expert.py --env LunarLanderContinuous lr=5e-4 batch_size=512   # config overrides
+    python recipes/train_expert.py --env AntBullet --export                # only copy the best actor into the package
+
+The config is ``recipes/config/expert/<env>.yaml``. Every ``eval_every`` frames the
+deterministic actor is evaluated on ``eval_episodes`` seeded episodes; the best one is kept
+(``runs/<env>/best_actor.pt``) and, with ``export_on_improve: true``, copied at once into
+``c2l_rl/experts/weights/<EnvName>.pt`` + ``.json``. Checkpoints (networks, optimisers, counters,
+best eval, the replay buffer) are written atomically every ``checkpoint_every`` frames.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import signal
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModule
+from tqdm import tqdm
+
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions import NormalParamExtractor
+from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.record.loggers.csv import CSVLogger
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from expert_utils import (  # noqa: E402
+    REPO_DIR,
+    atomic_torch_save,
+    command_line,
+    export_expert,
+    load_config,
+    make_gym_env,
+    mean_std,
+    run_episodes,
+)
+
+from c2l_rl.experts import ACTIVATIONS, build_actor_mlp, clone_actor_mlp_state  # noqa: E402
+
+
+def build_networks(cfg, env):
+    """SAC actor (``ProbabilisticActor`` + ``TanhNormal``) and Q network for ``env``'s specs."""
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    action_spec = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
+    action_dim = action_spec.shape[-1]
+    actor_mlp = build_actor_mlp(obs_dim, action_dim, list(cfg.actor_hidden_sizes), cfg.activation)
+    actor_module = TensorDictModule(
+        torch.nn.Sequential(actor_mlp, NormalParamExtractor(scale_mapping=f"biased_softplus_{cfg.scale_init}",
+                                                            scale_lb=cfg.scale_lb)),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        actor_module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high, "tanh_loc": False},
+        return_log_prob=False,
+    )
+    qvalue = ValueOperator(
+        MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=list(cfg.critic_hidden_sizes),
+            activation_class=ACTIVATIONS[cfg.activation]),
+        in_keys=["observation", "action"],
+    )
+    architecture = {
+        "obs_dim": int(obs_dim),
+        "action_dim": int(action_dim),
+        "hidden_sizes": [int(h) for h in cfg.actor_hidden_sizes],
+        "activation": str(cfg.activation),
+        "action_low": action_spec.space.low.tolist(),
+        "action_high": action_spec.space.high.tolist(),
+        "output": "2*action_dim: loc then pre-softplus scale (NormalParamExtractor); action = tanh(loc) scaled",
+    }
+    return actor, actor_mlp, qvalue, architecture
+
+
+class Trainer:
+    """Holds the SAC state of one run and its checkpoint/resume logic."""
+
+    def __init__(self, cfg, run_dir: Path, *, resume: bool):
+        self.cfg, self.run_dir = cfg, run_dir
+        self.ckpt_path = run_dir / "checkpoint.pt"
+        self.buffer_dir = run_dir / "replay_buffer"
+        torch.manual_seed(cfg.seed)
+        self.env = make_gym_env(cfg.env_name, seed=cfg.seed, max_steps=cfg.max_episode_steps)
+        self.eval_env = make_gym_env(cfg.env_name, seed=cfg.eval_seed, max_steps=cfg.max_episode_steps)
+        self.actor, self.actor_mlp, qvalue, self.architecture = build_networks(cfg, self.env)
+        # initialise lazy shapes
+        with torch.no_grad():
+            td = self.env.fake_tensordict()
+            self.actor(td)
+            qvalue(td)
+        self.loss = SACLoss(
+            self.actor, qvalue, num_qvalue_nets=2, loss_function=cfg.loss_function, alpha_init=cfg.alpha_init,
+            action_spec=self.env.action_spec, target_entropy=cfg.target_entropy,
+        )
+        self.loss.make_value_estimator(gamma=cfg.gamma)
+        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        # fused Adam: same update rule, ~10% faster SAC updates on one CPU thread
+        adam = functools.partial(torch.optim.Adam, lr=cfg.lr, fused=cfg.fused_adam)
+        self.opt_actor = adam(self.loss.actor_network_params.flatten_keys().values())
+        self.opt_critic = adam(self.loss.qvalue_network_params.flatten_keys().values())
+        self.opt_alpha = adam([self.loss.log_alpha])
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size,
+        )
+        self.frames = 0
+        self.updates = 0
+        self.wall_time = 0.0
+        self.best = None  # {"return", "frames", "actor_mlp", ...}
+        self.starts = 0
+        if resume:
+            self._load()
+        self.starts += 1
+
+    # ------------------------------------------------------------- checkpoint
+    def _state(self) -> dict:
+        return {
+            "config": OmegaConf.to_container(self.cfg),
+            "loss": self.loss.state_dict(),
+            "opt_actor": self.opt_actor.state_dict(),
+            "opt_critic": self.opt_critic.state_dict(),
+            "opt_alpha": self.opt_alpha.state_dict(),
+            "frames": self.frames,
+            "updates": self.updates,
+            "wall_time": self.wall_time,
+            "best": self.best,
+            "starts": self.starts,
+            "torch_rng": torch.random.get_rng_state(),
+        }
+
+    def save(self) -> None:
+        if self.cfg.save_buffer and len(self.buffer):
+            tmp = self.run_dir / "replay_buffer.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            self.buffer.dumps(tmp)
+            (tmp / "frames.txt").write_text(str(self.frames))
+            shutil.rmtree(self.buffer_dir, ignore_errors=True)
+            tmp.rename(self.buffer_dir)
+        atomic_torch_save(self._state(), self.ckpt_path)
+
+    def _load(self) -> None:
+        if not self.ckpt_path.exists():
+            raise ValueError(f"--resume: no checkpoint at {self.ckpt_path}; start a fresh run without --resume.")
+        state = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+        self.loss.load_state_dict(state["loss"])
+        self.opt_actor.load_state_dict(state["opt_actor"])
+        self.opt_critic.load_state_dict(state["opt_critic"])
+        self.opt_alpha.load_state_dict(state["opt_alpha"])
+        self.frames, self.updates = state["frames"], state["updates"]
+        self.wall_time, self.best, self.starts = state["wall_time"], state["best"], state["starts"]
+        torch.random.set_rng_state(state["torch_rng"])
+        torch.manual_seed(self.cfg.seed + 1000 * self.starts)  # fresh exploration noise after a restart
+        self.env.set_seed(self.cfg.seed + 1000 * self.starts)
+        if (self.buffer_dir / "frames.txt").exists():
+            self.buffer.loads(self.buffer_dir)
+            print(f"resumed at {self.frames} frames with {len(self.buffer)} transitions in the buffer", flush=True)
+        else:
+            print(f"resumed at {self.frames} frames; replay buffer is refilled", flush=True)
+
+    # ------------------------------------------------------------------- eval
+    def evaluate(self) -> float:
+        returns = run_episodes(self.eval_env, self.actor, episodes=self.cfg.eval_episodes, seed=self.cfg.eval_seed,
+                               max_steps=self.cfg.max_episode_steps)
+        mean, std = mean_std(returns)
+        improved = self.best is None or mean > self.best["return"]
+        if improved:
+            self.best = {
+                "return": mean,
+                "std": std,
+                "frames": self.frames,
+                "actor_mlp": clone_actor_mlp_state(self.actor_mlp),
+                "architecture": self.architecture,
+                "training": {
+                    "frames": self.frames,
+                    "updates": self.updates,
+                    "wall_time_s": round(self.wall_time, 1),
+                    "command": f"python recipes/train_expert.py --env {self.cfg.env_name}",
+                    "config": OmegaConf.to_container(self.cfg),
+                },
+                "training_eval": {"mean": mean, "std": std, "episodes": self.cfg.eval_episodes,
+                                  "first_seed": self.cfg.eval_seed, "env": "torchrl GymEnv"},
+            }
+            atomic_torch_save(self.best, self.run_dir / "best_actor.pt")
+            if self.cfg.export_on_improve:
+                export_expert(self.cfg.env_name, self.best)
+        return mean, std, improved
+
+    # ------------------------------------------------------------------ train
+    def update(self, logger_values: dict) -> None:
+        batch = self.buffer.sample()
+        losses = self.loss(batch)
+        # one backward: SACLoss detaches the Q params in the actor loss and the actor in the Q target
+        total = losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]
+        for opt in (self.opt_critic, self.opt_actor, self.opt_alpha):
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in (self.opt_critic, self.opt_actor, self.opt_alpha):
+            opt.step()
+        self.target_updater.step()
+        self.updates += 1
+        for key in ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy"):
+            logger_values[key] = float(losses[key].detach())
+
+    def train(self, total_frames: int) -> None:
+        cfg = self.cfg
+        logger = CSVLogger(exp_name="sac", log_dir=str(self.run_dir / "logs"))
+        fresh = self.frames == 0
+        # updates start once the buffer holds the warm-up frames (fresh run) or, after a resume
+        # without a saved buffer, the refill frames collected by the current policy
+        learning_starts = cfg.init_random_frames if fresh else (
+            0 if len(self.buffer) else min(cfg.resume_refill_frames, cfg.buffer_size))
+        collector = Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=cfg.frames_per_batch,
+            total_frames=-1,
+            init_random_frames=cfg.init_random_frames if fresh else None,
+        )
+        collector.set_seed(cfg.seed + 1000 * self.starts)
+        pbar = tqdm(total=total_frames, initial=self.frames, desc=cfg.env_name, mininterval=cfg.progress_interval_s,
+                    file=sys.stdout)
+        last_eval = self.frames // cfg.eval_every
+        last_ckpt = self.frames // cfg.checkpoint_every
+        stop = {"signal": None}
+
+        def request_stop(signum, frame):  # checkpoint at the end of the current batch, then exit
+            stop["signal"] = signum
+
+        previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+        tic = time.perf_counter()
+        values: dict = {}
+        episode_returns: list[float] = []
+        try:
+            for batch in collector:
+                batch = batch.reshape(-1)
+                self.buffer.extend(batch)
+                n = batch.numel()
+                self.frames += n
+                pbar.update(n)
+                done = batch["next", "done"].reshape(-1)
+                if done.any():
+                    episode_returns += batch["next", "episode_reward"].reshape(-1)[done].tolist()
+                if len(self.buffer) >= max(learning_starts, cfg.batch_size):
+                    for _ in range(max(1, round(cfg.utd_ratio * n))):
+                        self.update(values)
+                now = time.perf_counter()
+                self.wall_time += now - tic
+                tic = now
+                if self.frames // cfg.eval_every > last_eval or self.frames >= total_frames:
+                    last_eval = self.frames // cfg.eval_every
+                    mean, std, improved = self.evaluate()
+                    values.update(eval_return=mean, eval_return_std=std, best_eval_return=self.best["return"])
+                    pbar.write(f"[{self.frames} frames, {self.updates} updates, {self.wall_time/60:.1f} min] "
+                               f"eval {mean:.1f} ± {std:.1f}{' (best)' if improved else ''}; "
+                               f"best {self.best['return']:.1f} @ {self.best['frames']}")
+                if episode_returns:
+                    values["train_episode_return"] = sum(episode_returns) / len(episode_returns)
+                    episode_returns = []
+                values["fps"] = self.frames / max(self.wall_time, 1e-9)
+                if self.frames % cfg.log_every < n:
+                    for key, value in values.items():
+                        logger.log_scalar(key, value, step=self.frames)
+                    pbar.set_postfix(ret=f"{values.get('train_episode_return', float('nan')):.0f}",
+                                     best=f"{(self.best or {}).get('return', float('nan')):.0f}")
+                if (self.frames // cfg.checkpoint_every > last_ckpt or self.frames >= total_frames
+                        or stop["signal"] is not None):
+                    last_ckpt = self.frames // cfg.checkpoint_every
+                    self.save()
+                if stop["signal"] is not None:
+                    pbar.write(f"signal {stop['signal']}: checkpoint written at {self.frames} frames; stopping")
+                    break
+                if self.frames >= total_frames:
+                    break
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            collector.shutdown()
+            pbar.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True, help="LunarLanderContinuous, HalfCheetahBullet or AntBullet")
+    parser.add_argument("--resume", action="store_true", help="continue from runs/<env>/checkpoint.pt")
+    parser.add_argument("--total-frames", type=int, default=None, help="stop at this many env frames in total")
+    parser.add_argument("--run-dir", default=None, help="default: runs/<env>")
+    parser.add_argument("--export", action="store_true",
+                        help="copy the run's best actor into c2l_rl/experts/weights and exit")
+    parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(1)
+    cfg = load_config(args.env, args.overrides)
+    torch.set_float32_matmul_precision(cfg.matmul_precision)
+    if args.total_frames is not None:
+        cfg.total_frames = args.total_frames
+    run_dir = Path(args.run_dir) if args.run_dir else REPO_DIR / "runs" / args.env
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if args.export:
+        best_path = run_dir / "best_actor.pt"
+        if not best_path.exists():
+            raise SystemExit(f"No best actor at {best_path}: train first.")
+        best = torch.load(best_path, map_location="cpu", weights_only=False)
+        print(f"exported {export_expert(args.env, best)} (training eval {best['return']:.1f} @ {best['frames']} frames)")
+        return
+    if not args.resume and (run_dir / "checkpoint.pt").exists():
+        raise SystemExit(f"{run_dir / 'checkpoint.pt'} exists: pass --resume to continue it, "
+                         f"or --run-dir to start elsewhere.")
+    print(f"{command_line()}\n{OmegaConf.to_yaml(cfg)}", flush=True)
+    trainer = Trainer(cfg, run_dir, resume=args.resume)
+    trainer.train(cfg.total_frames)
+    best = trainer.best
+    print(f"done: {trainer.frames} frames, {trainer.updates} updates, {trainer.wall_time/60:.1f} min; "
+          f"best eval {best['return']:.1f} ± {best['std']:.1f} at {best['frames']} frames", flush=True)
+
+
+if __name__ == "__main__":
+    main()
