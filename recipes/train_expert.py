@@ -325,8 +325,10 @@ def main(argv: list[str] | None = None) -> None:
     trainer = Trainer(cfg, run_dir, resume=args.resume)
     trainer.train(cfg.total_frames)
     best = trainer.best
-    print(f"done: {trainer.frames} frames, {trainer.updates} updates, {trainer.wall_time/60:.1f} min; "
-          f"best eval {best['return']:.1f} ± {best['std']:.1f} at {best['frames']} frames", flush=True)
+    best_text = "no evaluation yet" if best is None else (
+        f"best eval {best['return']:.1f} ± {best['std']:.1f} at {best['frames']} frames")
+    print(f"stopped: {trainer.frames} frames, {trainer.updates} updates, {trainer.wall_time/60:.1f} min; {best_text}",
+          flush=True)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,191 @@
+"""Helpers shared by the imitation recipes (``imitate.py``, ``c2l.py``, the sweeps).
+
+Everything here is plain TorchRL: actors are ``TensorDictModule``s, data goes through a
+``TensorDictReplayBuffer``, losses are ``LossModule``s with ``loss_*`` outputs, logs go to a
+torchrl logger. The recipes keep their main loop readable by calling these.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import yaml
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.modules import MLP
+from tqdm import tqdm
+
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+
+METHODS = ("bc", "doubil", "residuil", "c2l", "c2l_star")
+
+
+# ----------------------------------------------------------------------------- config
+def load_config(name: str, argv: list[str] | None = None, *, description: str = "") -> dict:
+    """Reads ``config/<name>.yaml`` and lets every top-level key be overridden from the CLI.
+
+    A key ``num_trajectories`` becomes the flag ``--num-trajectories``; lists take several
+    values (``--methods bc c2l``); nested sections are overridden with ``--set section.key=value``.
+    """
+    with open(CONFIG_DIR / f"{name}.yaml") as f:
+        cfg = yaml.safe_load(f)
+    parser = argparse.ArgumentParser(description=description or f"recipes/{name}.py")
+    for key, value in cfg.items():
+        if isinstance(value, dict):
+            continue
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            parser.add_argument(flag, type=_parse_bool, default=value, metavar="BOOL")
+        elif isinstance(value, list):
+            kind = type(value[0]) if value else str
+            parser.add_argument(flag, type=kind, nargs="+", default=value)
+        elif value is None:
+            parser.add_argument(flag, type=_parse_none_or_value, default=None)
+        else:
+            parser.add_argument(flag, type=type(value), default=value)
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a nested config entry, e.g. --set train.steps=2000")
+    args = parser.parse_args(argv)
+    overrides = vars(args).pop("set")
+    cfg.update({k: v for k, v in vars(args).items()})
+    for item in overrides:
+        path, _, raw = item.partition("=")
+        if not raw:
+            parser.error(f"--set expects SECTION.KEY=VALUE, got {item!r}")
+        node = cfg
+        *parents, leaf = path.split(".")
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                parser.error(f"--set {item!r}: no config section {p!r}")
+            node = node[p]
+        if leaf not in node:
+            parser.error(f"--set {item!r}: unknown key {leaf!r} (known: {sorted(node)})")
+        node[leaf] = yaml.safe_load(raw)
+    return cfg
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.lower()
+    if lowered in {"1", "true", "yes", "on"}:
+        return True
+    if lowered in {"0", "false", "no", "off"}:
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean, got {text!r}")
+
+
+def _parse_none_or_value(text: str):
+    return None if text.lower() in {"none", "null"} else yaml.safe_load(text)
+
+
+# ----------------------------------------------------------------------------- networks
+def make_network(in_dim: int, out_dim: int, hidden_sizes: list[int], activation: str = "relu") -> nn.Module:
+    """An MLP, or a single affine layer when ``hidden_sizes`` is empty (the linear policy class)."""
+    if not hidden_sizes:
+        return nn.Linear(in_dim, out_dim)
+    activations = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+    return MLP(in_features=in_dim, out_features=out_dim, num_cells=list(hidden_sizes),
+               activation_class=activations[activation])
+
+
+def make_actor(obs_dim: int, action_dim: int, cfg: dict) -> TensorDictModule:
+    """Deterministic actor ``observation -> action`` (regresses the commanded action)."""
+    net = make_network(obs_dim, action_dim, cfg.get("hidden_sizes", []), cfg.get("activation", "relu"))
+    return TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
+
+
+def make_discriminator(obs_dim: int, action_dim: int, cfg: dict) -> TensorDictModule:
+    """Adversary ``f(s_{t-k})`` of the minimax game: instrument -> action-sized vector."""
+    net = make_network(obs_dim, action_dim, cfg.get("hidden_sizes", []), cfg.get("activation", "relu"))
+    return TensorDictModule(net, in_keys=["iv_observation"], out_keys=["iv_critic"])
+
+
+# ----------------------------------------------------------------------------- data
+def valid_steps(data: TensorDictBase, *mask_keys) -> TensorDictBase:
+    """Flattens ``[N, T]`` data to the ``[M]`` rows where every given mask is True."""
+    keep = torch.ones(data.shape, dtype=torch.bool)
+    for key in mask_keys:
+        if key in data.keys(True):
+            keep &= data.get(key).reshape(data.shape).bool()
+    flat = data[keep]
+    if flat.numel() == 0:
+        raise ValueError(f"No valid steps left after masking with {mask_keys}.")
+    return flat
+
+
+def make_buffer(data: TensorDictBase, batch_size: int, seed: int) -> TensorDictReplayBuffer:
+    """A replay buffer holding ``data`` (flat) and sampling seeded batches of ``batch_size``."""
+    generator = torch.Generator().manual_seed(seed)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(data.numel()),
+        sampler=RandomSampler(),
+        batch_size=min(batch_size, data.numel()),
+        generator=generator,
+    )
+    buffer.extend(data.reshape(-1))
+    return buffer
+
+
+# ----------------------------------------------------------------------------- training
+@dataclass
+class TrainLog:
+    """Loss curves of one training run (``loss_*`` keys → values every ``log_every`` steps)."""
+
+    history: dict[str, list[float]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def last(self, key: str) -> float:
+        return self.history[key][-1]
+
+
+def train_loss(
+    loss_module: nn.Module,
+    buffer: TensorDictReplayBuffer,
+    optimizer: torch.optim.Optimizer,
+    *,
+    steps: int,
+    log_every: int = 100,
+    logger=None,
+    log_prefix: str = "",
+    progress: bool = True,
+    desc: str = "train",
+) -> TrainLog:
+    """Minimises the sum of the ``loss_*`` outputs of ``loss_module`` for ``steps`` batches.
+
+    With several players (``loss_actor`` + ``loss_discriminator`` of :class:`~c2l_rl.MinimaxIVLoss`)
+    each loss depends only on its own player's parameters, so one backward of the sum and one
+    (optimistic) optimiser step with a parameter group per player is a simultaneous game step.
+    """
+    log = TrainLog()
+    start = time.perf_counter()
+    bar = tqdm(range(steps), desc=desc, disable=not progress, leave=False, mininterval=1.0)
+    for step in bar:
+        batch = buffer.sample()
+        out = loss_module(batch)
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step % log_every == 0 or step == steps - 1:
+            values = {k: float(v) for k, v in out.items() if v.numel() == 1}
+            for key, value in values.items():
+                log.history.setdefault(key, []).append(value)
+                if logger is not None:
+                    logger.log_scalar(f"{log_prefix}{key}", value, step=step)
+            bar.set_postfix({k: f"{v:.3g}" for k, v in values.items() if k.startswith("loss_")})
+    log.seconds = time.perf_counter() - start
+    return log
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    """A detached copy (no grad) of a trained module, e.g. the BC policy used for resampling."""
+    clone = copy.deepcopy(module)
+    for p in clone.parameters():
+        p.requires_grad_(False)
+    return clone
