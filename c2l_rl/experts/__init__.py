@@ -19,7 +19,6 @@ Examples:
 """
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -34,6 +33,7 @@ __all__ = [
     "SquashedMeanPolicy",
     "WEIGHTS_DIR",
     "build_actor_mlp",
+    "clone_actor_mlp_state",
     "expert_record",
     "load_expert",
     "shipped_experts",
@@ -184,4 +184,4 @@ def load_expert(env_name: str, **env_kwargs) -> TensorDictModule:
 
 def clone_actor_mlp_state(mlp: nn.Module) -> dict[str, torch.Tensor]:
     """A detached float32 CPU copy of an actor MLP's ``state_dict`` (what is shipped)."""
-    return {k: v.detach().to("cpu", torch.float32).clone() for k, v in copy.copy(mlp.state_dict()).items()}
+    return {k: v.detach().to("cpu", torch.float32).clone() for k, v in mlp.state_dict().items()}

@@ -177,9 +177,9 @@ class MinimaxIVLoss(LossModule):
             "the instrument s_{t-k}; annotate the data with c2l_rl.IVFinder",
         )
         valid = valid_mask(tensordict, keys.iv_mask, keys.mask)
-        check_step_tensor(action, valid, "action")
-        check_step_tensor(obs, valid, "observation")
-        check_step_tensor(iv_obs, valid, "iv_observation")
+        action = masked_step_tensor(action, valid, "action")
+        obs = masked_step_tensor(obs, valid, "observation")
+        iv_obs = masked_step_tensor(iv_obs, valid, "iv_observation")
 
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             pred = call_network(self.actor_network, obs, self._actor_out_key)
@@ -205,6 +205,8 @@ class MinimaxIVLoss(LossModule):
         if self.discriminator_penalty:
             masked_critic = torch.where(valid.unsqueeze(-1), critic, torch.zeros_like(critic))
             loss_discriminator = loss_discriminator + self.discriminator_penalty * torch.linalg.norm(masked_critic)
+        if not bool(torch.isfinite(loss_actor + loss_discriminator)):
+            raise_non_finite({"action": action, "observation": obs, "iv_observation": iv_obs}, valid)
         out = TensorDict(
             loss_actor=loss_actor,
             loss_discriminator=loss_discriminator,
@@ -255,6 +257,9 @@ def output_key(module: TensorDictModuleBase, role: str, preferred: NestedKey | N
 
 def call_network(module: TensorDictModuleBase, inputs: torch.Tensor, out_key: NestedKey) -> torch.Tensor:
     """Evaluates a one-input TensorDict module on ``inputs`` (any leading batch shape)."""
+    if type(module) is TensorDictModule and len(module.out_keys) == 1:
+        # A plain wrapper: skip the TensorDict round trip (a large share of a small step).
+        return module.module(inputs)
     td = TensorDict({module.in_keys[0]: inputs}, batch_size=inputs.shape[:-1], device=inputs.device)
     return module(td).get(out_key)
 
@@ -297,13 +302,32 @@ def valid_mask(tensordict: TensorDictBase, iv_mask_key: NestedKey, mask_key: Nes
     return valid
 
 
-def check_step_tensor(x: torch.Tensor, valid: torch.Tensor, name: str) -> None:
-    if x.shape[: valid.ndim] != valid.shape or x.ndim != valid.ndim + 1:
+def masked_step_tensor(x: torch.Tensor, valid: torch.Tensor, name: str) -> torch.Tensor:
+    """Checks ``x`` is ``[*batch, dim]`` and zeroes its invalid steps.
+
+    Zeroing matters for the gradients: a NaN in a padded row would otherwise reach the
+    weight gradients through ``0 * NaN`` even though the loss itself masks that row.
+    """
+    if x.ndim != valid.ndim + 1 or x.shape[: valid.ndim] != valid.shape:
         raise ValueError(
             f"{name} must have shape [*batch, dim] with batch {tuple(valid.shape)}, got {tuple(x.shape)}."
         )
-    if not bool(torch.isfinite(x[valid]).all()):
-        raise ValueError(f"{name} has NaN or inf entries on valid steps; clean the data before training.")
+    return torch.where(valid.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
+def raise_non_finite(inputs: dict[str, torch.Tensor], valid: torch.Tensor) -> None:
+    """Names the input with NaN/inf entries on valid steps, or blames the networks."""
+    for name, x in inputs.items():
+        bad = ~torch.isfinite(x).all(-1) & valid
+        if bool(bad.any()):
+            raise ValueError(
+                f"{name} has NaN or inf entries on {int(bad.sum())} valid steps; clean the data "
+                "(or mask those steps) before training."
+            )
+    raise ValueError(
+        "The loss is not finite although the inputs are: a network produced NaN/inf (diverged "
+        "training? try a smaller learning rate)."
+    )
 
 
 def check_prediction(pred: torch.Tensor, action: torch.Tensor, role: str) -> None:

@@ -211,9 +211,10 @@ class ConfoundingNoise(Transform):
         self.standardize = bool(standardize)
         self.shared = bool(shared)
         self.action_key = action_key
-        self._weights = torch.tensor(weights, dtype=torch.float32)
+        self._weights = torch.tensor(weights, dtype=torch.float32).view(-1, 1)
         self._bounds: tuple | None | bool = False  # False: not looked up yet
-        self._pending_commanded = None
+        self._pending = None  # (tensordict, commanded action) between inv() and _step()
+        self._recorded_commanded = None  # what inv() recorded, so the post-step hook does not redo it
         self.set_seed(seed)
 
     # ------------------------------------------------------------ config / seeding
@@ -264,7 +265,7 @@ class ConfoundingNoise(Transform):
 
     def _draw(self, shape, distribution, params, scale) -> torch.Tensor:
         x = sample_noise(self._rng, distribution, tuple(shape), standardize=self.standardize, params=params)
-        return torch.from_numpy(x * scale).to(torch.float32)
+        return torch.from_numpy((x * scale).astype(np.float32))
 
     def _draw_confounders(self, shape) -> torch.Tensor:
         if self.scale == 0:
@@ -273,8 +274,9 @@ class ConfoundingNoise(Transform):
 
     def _noise_from_history(self, history: torch.Tensor, action_dim: int) -> torch.Tensor:
         """``sum_j c_j u_{t-j}`` (broadcast to the action dims) plus fresh ``e_t``."""
-        weights = self._weights.to(history.device)
-        noise = (history * weights.view(-1, 1)).sum(-2)
+        if self._weights.device != history.device:
+            self._weights = self._weights.to(history.device)
+        noise = (history * self._weights).sum(-2)
         noise = noise.expand(*noise.shape[:-1], action_dim)
         if self.action_noise_scale > 0:
             e = self._draw(noise.shape, self.action_noise_distribution, self._action_noise_params,
@@ -394,27 +396,36 @@ class ConfoundingNoise(Transform):
         return noise
 
     def _record(self, root: TensorDictBase) -> torch.Tensor:
-        """Writes expert / commanded / executed actions into ``root``; returns the executed action."""
+        """Writes expert / commanded / executed actions into ``root``; returns the commanded action."""
         policy_action = root.get(self.action_key)
         commanded = policy_action + self._noise_for_step(root)
-        executed = self._clip(commanded)
         root.set(EXPERT_ACTION_KEY, policy_action)
+        root.set(EXECUTED_ACTION_KEY, self._clip(commanded))
         root.set(self.action_key, commanded)
-        root.set(EXECUTED_ACTION_KEY, executed)
-        return executed
+        return commanded
+
+    def _finish_pending(self) -> None:
+        # inv() left the executed action under "action" for the wrapped env to read;
+        # once the wrapped env has stepped, the row gets the commanded action back.
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            root, commanded = pending
+            root.set(self.action_key, commanded)
+            self._recorded_commanded = commanded
 
     # ------------------------------------------------------------- env hooks
     def inv(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # Called by TransformedEnv._step with the caller's own tensordict when this
-        # transform is the env's transform: record there, then hand a shallow copy
-        # carrying the executed action to the wrapped env.
+        # TransformedEnv._step calls this with the caller's own tensordict when this
+        # transform is the env's transform (not inside a Compose). Record there, and let
+        # the wrapped env read the executed action from it (no copy): _step() below puts
+        # the commanded action back once the wrapped env has stepped.
+        self._finish_pending()
         if self._env() is None:
             return tensordict
-        executed = self._record(tensordict)
-        self._pending_commanded = tensordict.get(self.action_key)
-        out = tensordict.clone(False)
-        out.set(self.action_key, executed)
-        return out
+        commanded = self._record(tensordict)
+        tensordict.set(self.action_key, tensordict.get(EXECUTED_ACTION_KEY))
+        self._pending = (tensordict, commanded)
+        return tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Inside a Compose: ``tensordict`` is already a copy; send clip(action + noise).
@@ -425,9 +436,10 @@ class ConfoundingNoise(Transform):
         return tensordict
 
     def _post_step_mdp_hooks(self, tensordict: TensorDictBase, tensordict_: TensorDictBase):
-        pending, self._pending_commanded = self._pending_commanded, None
-        if pending is not None and tensordict.get(self.action_key, None) is pending:
-            return tensordict, tensordict_  # already recorded by inv() in this very tensordict
+        self._finish_pending()
+        recorded, self._recorded_commanded = self._recorded_commanded, None
+        if recorded is not None and tensordict.get(self.action_key, None) is recorded:
+            return tensordict, tensordict_  # inv() already recorded this very tensordict
         self._record(tensordict)
         return tensordict, tensordict_
 
@@ -443,11 +455,19 @@ class ConfoundingNoise(Transform):
             mask = reset.reshape(*batch, -1).any(-1)
             if bool(mask.all()):
                 mask = None
-        if mask is None or history is None or noise is None:
+        if mask is None:
             history = self._draw_confounders((*batch, self.duration, m)).to(tensordict_reset.device)
             noise = self._noise_from_history(history, action_dim)
         else:
-            history, noise = history.clone(), noise.clone()
+            # Partial reset: only the reset rows get a fresh history. The rows that go on
+            # keep theirs; when the caller did not pass it (maybe_reset hands _reset only),
+            # TorchRL restores them from the root tensordict after the reset.
+            device = tensordict_reset.device
+            if history is None or noise is None:
+                history = torch.zeros((*batch, self.duration, m), dtype=torch.float32, device=device)
+                noise = torch.zeros((*batch, action_dim), dtype=torch.float32, device=device)
+            else:
+                history, noise = history.clone(), noise.clone()
             n = int(mask.sum())
             if n:
                 fresh = self._draw_confounders((n, self.duration, m)).to(history.device)
@@ -459,25 +479,25 @@ class ConfoundingNoise(Transform):
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._finish_pending()
         history = tensordict.get(CONFOUNDER_HISTORY_KEY, None)
         if history is None:
             raise RuntimeError(
                 f"ConfoundingNoise: no {CONFOUNDER_HISTORY_KEY!r} in the tensordict passed to step(); "
                 "reset the env first."
             )
-        m = history.shape[-1]
-        action_dim = tensordict.get(self.action_key).shape[-1]
-        u = self._draw_confounders((*history.shape[:-2], m)).to(history.device)
+        u = self._draw_confounders(history.shape[:-2] + history.shape[-1:]).to(history.device)
         new_history = torch.cat([u.unsqueeze(-2), history[..., :-1, :]], dim=-2)
-        noise = self._noise_from_history(new_history, action_dim)
+        noise = self._noise_from_history(new_history, tensordict.get(CONFOUNDING_NOISE_KEY).shape[-1])
         stepped = tensordict.get("_step", None)
         if stepped is not None and not bool(stepped.all()):
             # rows that did not step keep their pending noise
             keep = ~stepped.reshape(history.shape[:-2])
             new_history[keep] = history[keep]
             noise[keep] = tensordict.get(CONFOUNDING_NOISE_KEY)[keep]
+            u = new_history[..., 0, :].clone()
         next_tensordict.set(CONFOUNDER_HISTORY_KEY, new_history)
-        next_tensordict.set(CONFOUNDER_KEY, new_history[..., 0, :].clone())
+        next_tensordict.set(CONFOUNDER_KEY, u)
         next_tensordict.set(CONFOUNDING_NOISE_KEY, noise)
         return next_tensordict
 

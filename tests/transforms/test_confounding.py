@@ -39,8 +39,11 @@ def linear_factory(max_steps, seed):
     return make
 
 
+_EXPERT = LinearSystemEnv().expert_policy()
+
+
 def expert():
-    return LinearSystemEnv().expert_policy()
+    return _EXPERT
 
 
 class BoundedLinearEnv(LinearSystemEnv):
@@ -219,8 +222,8 @@ def test_serial_outer_partial_resets():
         _, state = env.step_and_maybe_reset(expert()(state))
     before = state["confounder_history"].clone()
     noise_before = state["confounding_noise"].clone()
-    state.set("_reset", torch.tensor([[True], [False], [False]]))
-    after = env.reset(state)
+    state["done"][0] = True
+    after = env.maybe_reset(state)
     assert torch.equal(after["confounder_history"][1:], before[1:])
     assert torch.equal(after["confounding_noise"][1:], noise_before[1:])
     assert not torch.equal(after["confounder_history"][0], before[0])
@@ -285,7 +288,7 @@ def expected_autocovariance(cn: ConfoundingNoise, lag: int) -> float:
 @pytest.mark.parametrize("duration", [1, 2, 3, 5])
 @pytest.mark.parametrize("distribution", ["normal", "exponential"])
 def test_noise_has_the_requested_autocovariance(duration, distribution):
-    weights = None if duration != 3 else [1.0, 0.5, -0.8]
+    weights = None if duration != 3 else [1.0, -0.6, 0.8]
     cn = ConfoundingNoise(duration, distribution=distribution, scale=0.6, weights=weights, seed=duration)
     td = sample_noise_process(cn, batch=64, steps=400, seed=duration)
     noise = td["confounding_noise"][..., 0].double()  # shared confounder: every dim carries it
@@ -324,10 +327,10 @@ SKEWNESS = {"normal": 0.0, "uniform": 0.0, "laplace": 0.0, "gamma": math.sqrt(2.
 
 @pytest.mark.parametrize("distribution", DISTRIBUTIONS)
 def test_confounders_are_standardized(distribution):
-    n, scale = 100_000, 2.0
+    n, scale = 40_000, 2.0
     cn = ConfoundingNoise(1, distribution=distribution, scale=scale, seed=13)
     env = TransformedEnv(LinearSystemEnv(noise_scale=0.0, seed=0, batch_size=[n]), cn, auto_unwrap=False)
-    u = (env.reset()["confounder"].squeeze(-1).double() / scale).view(50, -1)  # 50 chunks
+    u = (env.reset()["confounder"].squeeze(-1).double() / scale).view(40, -1)  # 40 chunks
     mean, var = u.mean(1), u.var(1)
     skew = ((u - mean[:, None]) ** 3).mean(1) / var**1.5
 

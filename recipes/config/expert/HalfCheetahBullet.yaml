@@ -8,7 +8,7 @@ max_episode_steps: 1000
 init_random_frames: 10000 # uniform-random warm-up before the first update
 frames_per_batch: 8       # collector batch; utd_ratio * frames_per_batch updates follow each batch
 utd_ratio: 1.0
-batch_size: 256
+batch_size: 128           # 128 rather than 256: updates ~40% cheaper on one shared core, similar progress per update
 buffer_size: 300000
 gamma: 0.98
 tau: 0.02
@@ -30,4 +30,4 @@ export_on_improve: true
 log_every: 1000
 progress_interval_s: 60
 fused_adam: true
-matmul_precision: highest # "medium" lets oneDNN use bf16 (AMX) inside fp32 matmuls: ~8% faster, less exact
+matmul_precision: medium  # oneDNN uses bf16 (AMX) inside fp32 matmuls (fp32 accumulate): ~15% faster updates; "highest" = exact fp32
