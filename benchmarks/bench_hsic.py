@@ -1,6 +1,7 @@
 """Time per HSIC test of each method against n, with dx = 28 and dy = 8 (Stage I's shapes).
 
-Prints seconds per test (best of ``--repeats`` runs, to resist noise from other processes), the
+Prints wall-clock and CPU seconds per test (best of ``--repeats`` runs, to resist noise from other
+processes; CPU time is the better guide on a shared machine), the
 log-log growth exponent of time in n, and each time as a ratio to a baseline measured in the same
 run (Nyström at the smallest n). Exact methods run only where feasible.
 
@@ -22,13 +23,30 @@ DX, DY = 28, 8
 NUM_MANY = 10
 
 
-def _best_time(fn, repeats: int) -> float:
-    best = math.inf
+def _best_times(fn, repeats: int) -> tuple[float, float]:
+    """Best wall-clock and best CPU (process) seconds over ``repeats`` runs."""
+    best_wall, best_cpu = math.inf, math.inf
     for _ in range(repeats):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - start)
-    return best
+        best_wall = min(best_wall, time.perf_counter() - wall)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    return best_wall, best_cpu
+
+
+def _print_table(title: str, times: dict[str, dict[int, float]], sizes: list[int], baseline: float) -> None:
+    header = f"{'method':32s}" + "".join(f"{f'n={n // 1000}k':>10s}" for n in sizes)
+    print(f"\n{title}")
+    print(header + f"{'slope':>8s}")
+    for label, row in times.items():
+        cells = "".join(f"{row[n]:10.4f}" if n in row else f"{'-':>10s}" for n in sizes)
+        ns = sorted(row)
+        slope = np.polyfit(np.log(ns), np.log([row[n] for n in ns]), 1)[0] if len(ns) > 1 else math.nan
+        print(f"{label:32s}{cells}{slope:8.2f}")
+    print(f"ratio to nystrom m=100 at n={sizes[0]} ({baseline * 1e3:.2f} ms) in this run")
+    print(header)
+    for label, row in times.items():
+        print(f"{label:32s}" + "".join(f"{row[n] / baseline:10.1f}" if n in row else f"{'-':>10s}" for n in sizes))
 
 
 def _cases(x: torch.Tensor, y: torch.Tensor, ys: list[torch.Tensor], psi_all: torch.Tensor):
@@ -63,7 +81,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     rng = np.random.default_rng(0)
-    times: dict[str, dict[int, float]] = {}
+    wall: dict[str, dict[int, float]] = {}
+    cpu: dict[str, dict[int, float]] = {}
     for n in args.sizes:
         x = torch.from_numpy(rng.standard_normal((n, DX)))
         y = torch.from_numpy(rng.standard_normal((n, DY)))
@@ -72,28 +91,19 @@ def main() -> None:
         for label, max_n, fn in _cases(x, y, ys, psi_all):
             if max_n is not None and n > max_n:
                 continue
-            fn()  # warm-up (allocations, lazy imports)
             slow = label.startswith(("gamma", "permutation")) and n >= 5_000
-            seconds = _best_time(fn, 1 if slow else args.repeats)
+            if not slow:
+                fn()  # warm-up (allocations, lazy imports)
+            seconds, cpu_seconds = _best_times(fn, 1 if slow else args.repeats)
             if label.startswith("nystrom many"):
-                seconds /= NUM_MANY
-            times.setdefault(label, {})[n] = seconds
-            print(f"  measured {label:32s} n={n:>7d}: {seconds * 1e3:10.2f} ms", flush=True)
+                seconds, cpu_seconds = seconds / NUM_MANY, cpu_seconds / NUM_MANY
+            wall.setdefault(label, {})[n] = seconds
+            cpu.setdefault(label, {})[n] = cpu_seconds
+            print(f"  {label:32s} n={n:>7d}: {seconds * 1e3:10.2f} ms wall, {cpu_seconds * 1e3:10.2f} ms cpu", flush=True)
 
-    sizes = args.sizes
-    baseline = times["nystrom m=100"][sizes[0]]
-    header = f"{'method':32s}" + "".join(f"{f'n={n // 1000}k':>10s}" for n in sizes) + f"{'slope':>8s}"
-    print(f"\nseconds per test (best of {args.repeats}; {args.threads} thread(s); dx={DX}, dy={DY})")
-    print(header)
-    for label, row in times.items():
-        cells = "".join(f"{row[n]:10.4f}" if n in row else f"{'-':>10s}" for n in sizes)
-        ns = sorted(row)
-        slope = np.polyfit(np.log(ns), np.log([row[n] for n in ns]), 1)[0] if len(ns) > 1 else math.nan
-        print(f"{label:32s}{cells}{slope:8.2f}")
-    print(f"\nratio to nystrom m=100 at n={sizes[0]} ({baseline * 1e3:.2f} ms) in this run")
-    print(header[:-8])
-    for label, row in times.items():
-        print(f"{label:32s}" + "".join(f"{row[n] / baseline:10.1f}" if n in row else f"{'-':>10s}" for n in sizes))
+    setting = f"{args.threads} thread(s); dx={DX}, dy={DY}; best of {args.repeats} (1 for exact at n>=5k)"
+    _print_table(f"wall-clock seconds per test ({setting})", wall, args.sizes, wall["nystrom m=100"][args.sizes[0]])
+    _print_table(f"CPU seconds per test ({setting})", cpu, args.sizes, cpu["nystrom m=100"][args.sizes[0]])
 
 
 if __name__ == "__main__":

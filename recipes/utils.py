@@ -189,3 +189,105 @@ def frozen_copy(module: nn.Module) -> nn.Module:
     for p in clone.parameters():
         p.requires_grad_(False)
     return clone
+
+
+# ----------------------------------------------------------------------------- Stage II methods
+def make_rollout_env(env_name: str, batch: int, env_kwargs: dict | None = None):
+    """A batched, restorable env for ``resample_from_iv``: vectorised for ``Linear``, SerialEnv otherwise."""
+    from functools import partial
+
+    from torchrl.envs import SerialEnv
+
+    from c2l_rl import make_env
+
+    env_kwargs = dict(env_kwargs or {})
+    if env_name == "Linear":
+        return make_env("Linear", batch_size=[batch], **env_kwargs)
+    return SerialEnv(batch, partial(make_env, env_name, **env_kwargs))
+
+
+def method_lag(method: str, lag: int | None) -> int:
+    """The instrument lag a method uses: 1 for the Swamy et al. baselines, Stage I's for C2L / C2L*."""
+    if method in ("doubil", "residuil"):
+        return 1
+    if lag is None:
+        raise ValueError(f"{method} needs the lag found by Stage I, but Stage I rejected every candidate lag.")
+    return lag
+
+
+def train_policy(
+    method: str,
+    data: TensorDictBase,
+    *,
+    lag: int | None,
+    env_name: str,
+    cfg: dict,
+    seed: int,
+    env_kwargs: dict | None = None,
+    bc_policy: TensorDictModule | None = None,
+    logger=None,
+    progress: bool = True,
+) -> tuple[TensorDictModule, TrainLog]:
+    """Trains one of :data:`METHODS` on ``[N, T]`` demonstrations and returns ``(actor, log)``.
+
+    ``c2l`` / ``doubil`` roll ``bc_policy`` (trained here with BC when not given) out of the
+    simulator from ``s_{t-k}``; ``c2l_star`` / ``residuil`` play the minimax IV game.
+    """
+    from torchrl.objectives import BCLoss
+
+    from c2l_rl import IVFinder, MinimaxIVLoss, OptimisticAdam, ResamplingIVLoss, resample_from_iv
+
+    if method not in METHODS:
+        raise ValueError(f"Unknown method {method!r}; choose one of {', '.join(METHODS)}.")
+    torch.manual_seed(seed)
+    obs_dim = data["observation"].shape[-1]
+    action_dim = data["action"].shape[-1]
+    actor = make_actor(obs_dim, action_dim, cfg["actor"])
+    train_cfg = cfg["train"]
+    mask = ("collector", "mask")
+    prefix = f"{method}/"
+
+    if method == "bc":
+        loss = BCLoss(actor, loss_function="l2")
+        buffer = make_buffer(valid_steps(data, mask), train_cfg["batch_size"], seed)
+        optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
+        log = train_loss(loss, buffer, optimizer, steps=train_cfg["steps"], log_every=train_cfg["log_every"],
+                         logger=logger, log_prefix=prefix, progress=progress, desc=method)
+        return actor, log
+
+    k = method_lag(method, lag)
+    annotated = IVFinder(lag=k)(data.clone())
+    if method in ("residuil", "c2l_star"):
+        mm = cfg["minimax"]
+        discriminator = make_discriminator(obs_dim, action_dim, cfg["discriminator"])
+        loss = MinimaxIVLoss(actor, discriminator, bc_coeff=mm["bc_coeff"],
+                             discriminator_penalty=mm["discriminator_penalty"])
+        optimizer = OptimisticAdam(
+            [{"params": list(loss.actor_network_params.values(True, True))},
+             {"params": list(loss.discriminator_network_params.values(True, True))}],
+            lr=mm["lr"], betas=tuple(mm["betas"]), weight_decay=train_cfg["weight_decay"],
+        )
+    else:
+        rs = cfg["resampling"]
+        if bc_policy is None:
+            bc_policy, _ = train_policy("bc", data, lag=None, env_name=env_name, cfg=cfg, seed=seed,
+                                        env_kwargs=env_kwargs, logger=logger, progress=progress)
+        annotated = resample_from_iv(
+            lambda batch: make_rollout_env(env_name, batch, env_kwargs), frozen_copy(bc_policy), annotated, k,
+            num_samples=rs["num_samples"], seed=seed, batch_size=rs["batch_size"],
+        )
+        loss = ResamplingIVLoss(actor, double_sample=rs["double_sample"])
+        optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
+    buffer = make_buffer(valid_steps(annotated, mask, "iv_mask"), train_cfg["batch_size"], seed)
+    log = train_loss(loss, buffer, optimizer, steps=train_cfg["steps"], log_every=train_cfg["log_every"],
+                     logger=logger, log_prefix=prefix, progress=progress, desc=method)
+    return actor, log
+
+
+def linear_gain_error(actor: TensorDictModule, expert_gain: torch.Tensor) -> float | None:
+    """Relative error ``|K_hat - K| / |K|`` of a linear actor ``a = W s + b`` (``K_hat = -W``), else None."""
+    net = actor.module
+    if not isinstance(net, nn.Linear):
+        return None
+    gain = -net.weight.detach()
+    return float(torch.linalg.norm(gain - expert_gain) / torch.linalg.norm(expert_gain))

@@ -17,35 +17,41 @@ entries; overwrite them to draw fresh randomness from a restored state (resampli
 Backends (one per simulator) read and write the state of the unwrapped gym env:
 
 * :class:`LunarLanderState` (Box2D): lander and both legs (pose, velocities), terrain
-  (rebuilt from the episode's reset seed), leg contacts, ``game_over``, ``prev_shaping``,
-  the solver's warm-start caches (contact impulses per manifold point and the leg
-  joints' accumulated impulses) and the sleep timers. Box2D's warm starting decides
-  the landing dynamics (with it switched off every heuristic landing crashes), so the
-  caches are part of the state: contact impulses through pybox2d's manifold API, joint
-  impulses and sleep timers (not exposed by pybox2d) at memory offsets that are located
-  and verified once per process. Measured: restore + replay reproduces the next
-  observation to <= 2e-7 over 1162 steps of noisy heuristic landings (482 steps with leg
-  contact, 5 sleep terminations). If the offsets cannot be verified, a warning says so
-  and restores lose the joint caches (deviations up to ~0.2 in the angular velocity at
-  touch-down).
+  (rebuilt from the episode's reset seed), leg-contact flags, ``game_over``,
+  ``prev_shaping``, the solver's warm-start caches (contact impulses per manifold point
+  and the leg joints' accumulated impulses), the sleep timers, and the contact list (pair,
+  touching status, order). Box2D's warm starting decides the landing dynamics (with it
+  switched off every heuristic landing crashes), so the caches are part of the state:
+  contact impulses through pybox2d's manifold API, joint impulses and sleep timers (not
+  exposed by pybox2d) at memory offsets that are located and verified once per process.
+  The contact list lets a restore replay the Begin/EndContact events that set
+  gymnasium's per-leg contact flags in the original world. Measured: restore + replay
+  reproduces the next observation to <= 6e-7 over 5000 steps of noisy heuristic landings
+  (leg contact, edge crossings and rest terminations included), states restored in random
+  order. If the offsets cannot be verified, a warning says so and restores lose the joint
+  caches (deviations up to ~0.25 in the angular velocity at touch-down).
 * :class:`BulletState` (PyBullet ``WalkerBaseBulletEnv``: HalfCheetah, Ant, ...): base
   pose and velocity, every joint's position and velocity, and the Python-side caches the
   next step reads (``feet_contact``, ``initial_z``, ``potential``) plus the last
   observation. PyBullet's cached link poses lag the joint state by a sub-step, so the
   env's own observation cannot be recomputed from the joint state (``calc_state()``
   after a reset of the joints differs by up to ~2e-2 for HalfCheetah's torso); the
-  recorded observation is therefore stored and returned on restore. Before every step
-  the state is written back through the same reset path (``canonical_steps=True``), which
-  clears PyBullet's history-dependent contact caches so that a step is a pure function
-  of ``sim_state`` and the action (without it, about one Ant step in 300 differs by
-  ~3e-4 when replayed). Measured: restore + replay reproduces the next observation to
-  <= 1e-6.
+  recorded observation is therefore stored and returned on restore. PyBullet also keeps
+  persistent contact manifolds (cached contact points with warm-start impulses) across
+  resets of the joints, which made a restored step depend on whatever was simulated
+  before (up to 3e-2 on HalfCheetah when restoring states in random order). A restore
+  therefore empties them first, and with ``canonical_steps=True`` (default) every normal
+  step does the same, so that a step is a pure function of ``sim_state`` and the action.
+  This drops the accumulated contact points at env-step boundaries (the four physics
+  sub-steps of a step keep theirs): measured against the stock env, about 1% of
+  HalfCheetah steps change by up to ~6e-3 and 1 Ant step in 300 by ~3e-4. Self-collision
+  manifolds are not emptied (none occurred in 5000 random-policy steps). Measured:
+  restore + replay reproduces the next observation to <= 1e-17 in random restore order.
 """
 from __future__ import annotations
 
 import abc
 import ctypes
-import math
 import warnings
 from functools import lru_cache
 
@@ -191,7 +197,7 @@ def _box2d_layout() -> _Box2DLayout | None:
     except Exception as err:  # a different Box2D build: fall back to approximate restores
         warnings.warn(
             f"Could not locate Box2D's joint impulses / sleep timers ({err}); LunarLander restores "
-            "will not reproduce the solver's warm start exactly (deviations up to ~0.2 at touch-down).",
+            "will not reproduce the solver's warm start exactly (deviations up to ~0.25 at touch-down).",
             RuntimeWarning,
             stacklevel=2,
         )
@@ -233,6 +239,7 @@ class LunarLanderState(SimStateBackend):
         self._layout = _box2d_layout()
         self._terrain_seed = 0
         self._warned_contacts = False
+        self._maps_of = None
         fields = [f"{b}_{q}" for b in self._BODIES for q in ("x", "y", "angle", "vx", "vy", "omega")]
         fields += ["leg0_contact", "leg1_contact", "game_over", "prev_shaping", "awake"]
         fields += [f"leg{i}_joint_{q}" for i in range(2) for q in ("impulse_x", "impulse_y", "impulse_limit", "impulse_motor")]
@@ -266,8 +273,12 @@ class LunarLanderState(SimStateBackend):
         ``world.contacts`` is reversed by pybox2d; ``contacts_gen`` walks the list in the
         order Box2D's ``Collide()`` updates it, which is the order of the contact events.
         """
-        bodies = {int(b.this): i for i, b in enumerate(self._bodies())}
-        edges = {int(f.this): i for i, f in enumerate(self.env.moon.fixtures)}
+        moon = self.env.moon
+        if self._maps_of is not moon:  # a new world (reset or restore): rebuild the pointer maps
+            self._bodies_at = {int(b.this): i for i, b in enumerate(self._bodies())}
+            self._edges_at = {int(f.this): i for i, f in enumerate(moon.fixtures)}
+            self._maps_of = moon
+        bodies, edges = self._bodies_at, self._edges_at
         for contact in self.env.world.contacts_gen:
             fa, fb = contact.fixtureA, contact.fixtureB
             if int(fa.this) in edges:
@@ -279,7 +290,8 @@ class LunarLanderState(SimStateBackend):
         env = self.env
         out = []
         for b in self._bodies():
-            out += [b.position[0], b.position[1], b.angle, b.linearVelocity[0], b.linearVelocity[1], b.angularVelocity]
+            (x, y), (vx, vy) = b.position, b.linearVelocity
+            out += [x, y, b.angle, vx, vy, b.angularVelocity]
         out += [float(env.legs[0].ground_contact), float(env.legs[1].ground_contact), float(env.game_over)]
         out += [float(env.prev_shaping), float(env.lander.awake)]
         if self._layout is not None:
@@ -407,6 +419,8 @@ class BulletState(SimStateBackend):
         True
     """
 
+    _AWAY = 1000.0  # metres the robot is moved up to drop its cached contacts
+
     def __init__(self, env, *, canonical_steps: bool = True):
         super().__init__(env)
         from pybullet_envs_gymnasium.gym_locomotion_envs import WalkerBaseBulletEnv
@@ -472,9 +486,28 @@ class BulletState(SimStateBackend):
             i += 2 * n
         return i
 
+    def _flush_contacts(self, state: np.ndarray) -> None:
+        """Empties PyBullet's persistent contact manifolds of the robot against the ground.
+
+        The manifolds keep contact points (and their warm-start impulses) across resets of
+        the joints, so a restored step would depend on the state simulated before. Moving
+        the robot far up and running collision detection drops every cached point beyond
+        the contact-breaking distance; the caller then writes the wanted state.
+        """
+        p = self.env._p
+        i = 0
+        for b, joints in zip(self._bodies, self._joints):
+            away = state[i : i + 3].tolist()
+            away[2] += self._AWAY
+            p.resetBasePositionAndOrientation(b, away, state[i + 3 : i + 7].tolist())
+            i += 13 + 2 * len(joints)
+        p.performCollisionDetection()
+
     def before_step(self, episode_seed: int, step: int) -> None:
         if self.canonical_steps:
-            self._write_physics(np.asarray(self._read_physics()))
+            physics = np.asarray(self._read_physics())
+            self._flush_contacts(physics)
+            self._write_physics(physics)
 
     def read(self, observation: np.ndarray) -> np.ndarray:
         robot = self.env.robot
@@ -486,6 +519,7 @@ class BulletState(SimStateBackend):
 
     def write(self, state: np.ndarray) -> np.ndarray:
         robot = self.env.robot
+        self._flush_contacts(state)
         i = self._write_physics(state)
         n_feet = len(robot.foot_list)
         robot.feet_contact[:] = state[i : i + n_feet]
@@ -650,9 +684,9 @@ def make_bullet(gym_id: str, *, seed: int | None = None, canonical_steps: bool =
         **gym_kwargs: passed to ``gymnasium.make``.
 
     Examples:
-        >>> env = make_bullet("HalfCheetahBulletEnv-v0", seed=0)  # doctest: +SKIP
-        >>> env.observation_spec["observation"].shape  # doctest: +SKIP
-        torch.Size([26])
+        >>> env = make_bullet("HalfCheetahBulletEnv-v0", seed=0)
+        >>> env.observation_spec["observation"].shape, env.sim_state_fields[-2:]
+        (torch.Size([26]), ('episode_seed', 'step'))
     """
     import gymnasium as gym
     import pybullet_envs_gymnasium  # noqa: F401  (registers the *BulletEnv-v0 ids)

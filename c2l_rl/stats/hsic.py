@@ -115,7 +115,8 @@ class HSICResult:
         null: the null approximation: ``"gamma"``, ``"three_cumulant"`` or ``"permutation"``.
         bandwidth_x: Gaussian width of ``x``'s kernel on z-scored data (``nan`` for precomputed features).
         bandwidth_y: same for ``y``.
-        num_features: feature columns per side (landmarks / cos-sin columns); ``None`` for exact methods.
+        num_features: landmarks (Nyström) or cos/sin columns (RFF) per side, the columns of ``phi`` for
+            :func:`hsic_test_features`; ``None`` for the exact methods.
         num_permutations: permutations drawn (``"permutation"`` only).
     """
 
@@ -316,7 +317,7 @@ class KernelFeatureMap:
         self.scale = scale
         self.bandwidth = float(bandwidth)
         self._basis = basis  # float32 landmarks [m, d] (Nyström) or frequencies [d, m/2] (RFF)
-        self._projection = projection  # float64 K_ZZ^{-1/2} factor [m, r] (Nyström) or None
+        self._projection = projection  # float32 K_ZZ^{-1/2} factor [m, r] (Nyström) or None
 
     @classmethod
     def fit(
@@ -366,7 +367,9 @@ class KernelFeatureMap:
             eigval, eigvec = torch.linalg.eigh(_gaussian_gram(landmarks, landmarks, width))
             keep = eigval > _NYSTROM_RCOND * eigval[-1]
             projection = eigvec[:, keep] / eigval[keep].sqrt()
-            return cls(kind=kind, mean=mean, scale=scale, bandwidth=width, basis=landmarks.float(), projection=projection)
+            return cls(
+                kind=kind, mean=mean, scale=scale, bandwidth=width, basis=landmarks.float(), projection=projection.float()
+            )
         freq = torch.randn(t.shape[1], num_features // 2, generator=generator, dtype=torch.float64).to(t.device)
         return cls(kind=kind, mean=mean, scale=scale, bandwidth=width, basis=(freq / width).float(), projection=None)
 
@@ -378,56 +381,55 @@ class KernelFeatureMap:
         return 2 * int(self._basis.shape[1])
 
     @property
+    def num_basis(self) -> int:
+        """Landmarks (Nyström) or cos/sin columns (RFF) drawn; Nyström may output fewer features."""
+        return int(self._basis.shape[0]) if self.kind == "nystrom" else 2 * int(self._basis.shape[1])
+
+    @property
     def input_dim(self) -> int:
+        """Number of columns of the data the map was fitted on."""
         return int(self.mean.shape[0])
 
-    def _raw(self, t: torch.Tensor) -> torch.Tensor:
-        """Features before the (Nyström) projection, float32: kernel values or cos/sin columns."""
+    def _features(self, t: torch.Tensor) -> torch.Tensor:
+        """Features of validated float64 rows ``t``, float32 ``[n, num_features]``."""
         z = ((t - self.mean) / self.scale).float()
         if self.kind == "nystrom":
-            return _gaussian_gram(z, self._basis, self.bandwidth)
+            # Projecting in float32 keeps the covariance accurate to ~1e-7; forming the covariance of the
+            # kernel columns first and projecting it after amplifies its rounding by |K_ZZ^{-1/2}|^2.
+            return _gaussian_gram(z, self._basis, self.bandwidth) @ self._projection
         proj = z @ self._basis
-        return torch.cat([torch.cos(proj), torch.sin(proj)], dim=1).mul_(math.sqrt(2.0 / (2 * proj.shape[1])))
+        return torch.cat([torch.cos(proj), torch.sin(proj)], dim=1).mul_(math.sqrt(1.0 / proj.shape[1]))
 
     def __call__(self, data: ArrayLike) -> torch.Tensor:
-        """Explicit features ``[n, num_features]`` (float32) of ``data`` ``[n]`` or ``[n, d]``."""
+        """Features ``[n, num_features]`` (float32) of ``data`` ``[n]`` or ``[n, d]``."""
         t = _as_matrix("data", data)
         if t.shape[1] != self.input_dim:
             raise ValueError(f"data must have {self.input_dim} columns like the fitted data; got {t.shape[1]}.")
-        raw = self._raw(t)
-        if self._projection is None:
-            return raw
-        return raw @ self._projection.to(raw.dtype)
+        return self._features(t.to(self.mean.device))
 
 
 @dataclass
 class _CentredFeatures:
-    """Column-centred raw features and the spectrum summaries of their (projected) covariance."""
+    """Column-centred features and the power traces of their covariance."""
 
-    raw: torch.Tensor  # [n, p] centred
-    projection: torch.Tensor | None  # [p, r] float64 or None
-    traces: tuple[float, float, float]  # tr C, tr C^2, tr C^3 of the [r, r] covariance C
+    features: torch.Tensor  # [n, r], columns centred
+    traces: tuple[float, float, float]  # tr C, tr C^2, tr C^3 of C = features^T features / n
 
 
-def _centre(raw: torch.Tensor, projection: torch.Tensor | None) -> _CentredFeatures:
-    n = raw.shape[0]
-    raw = raw - raw.mean(dim=0, keepdim=True)
-    cov = (raw.T @ raw).double() / n
-    if projection is not None:
-        cov = projection.T @ cov @ projection
+def _centre(features: torch.Tensor, *, inplace: bool = False) -> _CentredFeatures:
+    n = features.shape[0]
+    mean = features.mean(dim=0, keepdim=True)
+    features = features.sub_(mean) if inplace else features - mean
+    cov = (features.T @ features).double() / n
     cov2 = cov @ cov
     traces = (float(torch.diagonal(cov).sum()), float((cov * cov).sum()), float((cov2 * cov).sum()))
-    return _CentredFeatures(raw, projection, traces)
+    return _CentredFeatures(features, traces)
 
 
 def _cross_statistic(fx: _CentredFeatures, fy: _CentredFeatures) -> float:
     """``n ||C_xy||_F^2`` with ``C_xy = Phi_c^T Psi_c / n``."""
-    n = fx.raw.shape[0]
-    cross = (fx.raw.T @ fy.raw.to(fx.raw.dtype)).double() / n
-    if fx.projection is not None:
-        cross = fx.projection.T @ cross
-    if fy.projection is not None:
-        cross = cross @ fy.projection
+    n = fx.features.shape[0]
+    cross = (fx.features.T @ fy.features).double() / n
     return n * float((cross * cross).sum())
 
 
@@ -513,15 +515,19 @@ def _centred_gram(z: torch.Tensor, bandwidth: float) -> torch.Tensor:
 def _exact_permutation(
     zx: torch.Tensor, zy: torch.Tensor, bx: float, by: float, num_permutations: int, generator: torch.Generator
 ) -> tuple[float, float, float, float]:
-    """Exact statistic against ``num_permutations`` permutations of ``y``'s rows."""
+    """Exact statistic against ``num_permutations`` random permutations of ``y``'s rows.
+
+    The centred Gram matrices are kept in float32 (each permuted statistic is memory-bound) and
+    every statistic, observed and permuted, is summed the same way in float64.
+    """
     n = zx.shape[0]
-    kc, lc = _centred_gram(zx, bx), _centred_gram(zy, by)
-    stat = float((kc * lc).sum()) / n
+    kc, lc = _centred_gram(zx, bx).float(), _centred_gram(zy, by).float()
+    stat = float((kc * lc).sum(dtype=torch.float64)) / n
     null = torch.empty(num_permutations, dtype=torch.float64)
     for b in range(num_permutations):
         perm = torch.randperm(n, generator=generator).to(zx.device)
-        null[b] = (kc * lc.index_select(0, perm).index_select(1, perm)).sum() / n
-    exceed = int((null >= stat - 1e-12 * abs(stat)).sum())  # ties count against rejection
+        null[b] = float((kc * lc.index_select(0, perm).index_select(1, perm)).sum(dtype=torch.float64)) / n
+    exceed = int((null >= stat - 1e-6 * abs(stat)).sum())  # near-ties count against rejection
     p_value = (1.0 + exceed) / (1.0 + num_permutations)
     return stat, p_value, float(null.mean()), float(null.var())
 
@@ -640,18 +646,18 @@ def hsic_test_many(
 
     if method in ("nystrom", "rff"):
         fx_map = KernelFeatureMap._fit(x_mat, kind=method, num_features=num_features, bandwidth=bw_x, seed=seeds[0])
-        fx = _centre(fx_map._raw(x_mat), fx_map._projection)
+        fx = _centre(fx_map._features(x_mat), inplace=True)
         results = []
         for y_mat, y_seed in zip(y_mats, seeds[2:]):
             fy_map = KernelFeatureMap._fit(y_mat, kind=method, num_features=num_features, bandwidth=bw_y, seed=y_seed)
-            fy = _centre(fy_map._raw(y_mat), fy_map._projection)
+            fy = _centre(fy_map._features(y_mat), inplace=True)
             stat = _cross_statistic(fx, fy)
             p_value, null_mean, null_var = _three_cumulant_result(stat, fx, fy, n)
             results.append(
                 HSICResult(
                     statistic=stat, p_value=p_value, reject=p_value <= alpha, method=method, n=n, alpha=alpha,
                     null_mean=null_mean, null_variance=null_var, null=_NULL_NAMES[method],
-                    bandwidth_x=fx_map.bandwidth, bandwidth_y=fy_map.bandwidth, num_features=fx_map.num_features,
+                    bandwidth_x=fx_map.bandwidth, bandwidth_y=fy_map.bandwidth, num_features=fx_map.num_basis,
                 )
             )
         return results
@@ -717,8 +723,8 @@ def hsic_test_features(phi: ArrayLike, psi: ArrayLike, *, alpha: float = 0.05) -
     _check_lengths(phi_t, psi_t, "psi", "phi")
     n = phi_t.shape[0]
     dtype = torch.promote_types(phi_t.dtype, psi_t.dtype)
-    fx = _centre(phi_t.to(dtype), None)
-    fy = _centre(psi_t.to(device=phi_t.device, dtype=dtype), None)
+    fx = _centre(phi_t.to(dtype))
+    fy = _centre(psi_t.to(device=phi_t.device, dtype=dtype))
     stat = _cross_statistic(fx, fy)
     p_value, null_mean, null_var = _three_cumulant_result(stat, fx, fy, n)
     return HSICResult(

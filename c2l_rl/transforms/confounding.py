@@ -407,11 +407,14 @@ class ConfoundingNoise(Transform):
     def _finish_pending(self) -> None:
         # inv() left the executed action under "action" for the wrapped env to read;
         # once the wrapped env has stepped, the row gets the commanded action back.
-        pending, self._pending = self._pending, None
+        # (per-step state goes through __dict__: nn.Module.__setattr__ costs ~10 us a call)
+        state = self.__dict__
+        pending = state["_pending"]
         if pending is not None:
+            state["_pending"] = None
             root, commanded = pending
             root.set(self.action_key, commanded)
-            self._recorded_commanded = commanded
+            state["_recorded_commanded"] = commanded
 
     # ------------------------------------------------------------- env hooks
     def inv(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -424,7 +427,7 @@ class ConfoundingNoise(Transform):
             return tensordict
         commanded = self._record(tensordict)
         tensordict.set(self.action_key, tensordict.get(EXECUTED_ACTION_KEY))
-        self._pending = (tensordict, commanded)
+        self.__dict__["_pending"] = (tensordict, commanded)
         return tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -437,7 +440,8 @@ class ConfoundingNoise(Transform):
 
     def _post_step_mdp_hooks(self, tensordict: TensorDictBase, tensordict_: TensorDictBase):
         self._finish_pending()
-        recorded, self._recorded_commanded = self._recorded_commanded, None
+        recorded = self.__dict__["_recorded_commanded"]
+        self.__dict__["_recorded_commanded"] = None
         if recorded is not None and tensordict.get(self.action_key, None) is recorded:
             return tensordict, tensordict_  # inv() already recorded this very tensordict
         self._record(tensordict)

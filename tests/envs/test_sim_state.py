@@ -86,11 +86,12 @@ STEPS = {"Linear": 300, "LunarLanderContinuous": 450, "HalfCheetahBullet": 150, 
 @pytest.mark.parametrize("name", ENV_NAMES)
 def test_restore_and_replay_reproduces_next_observation(name):
     env = make_env(name, seed=1)
-    data = record(env, policy_for(name, env), STEPS[name])
+    data = record(env, policy_for(name, env, seed=1), STEPS[name])
     if name == "LunarLanderContinuous":
         legs = data["observation"][:, 6:8].sum(-1) > 0
         assert legs.sum() >= 50, "the rollout must include the landing phase (leg contact)"
-        assert data["next", "terminated"].sum() >= 2, "the rollout must include episode ends"
+        at_rest = data["next", "terminated"] & (data["next", "reward"] == 100)
+        assert at_rest.sum() >= 2, "the rollout must include landings that end at rest (Box2D sleep)"
     # random order: states of several episodes interleaved, so nothing carries over between restores
     order = np.random.default_rng(0).permutation(len(data))
     obs_dev, next_dev, reward_dev, terminated_ok = replay(env, data, order)
@@ -148,9 +149,13 @@ def test_partial_reset_mask_restores_only_masked_sub_envs():
         env.close()
     # a single env asked to reset with "_reset" False keeps its state
     base = make_env("LunarLanderContinuous", seed=2).base_env
-    td = base.rollout(3)
+    last = base.rollout(3)["next"][-1]
     kept = base.reset(TensorDict(_reset=torch.tensor([False])))
-    assert torch.equal(kept["sim_state"], td["next", "sim_state"][-1])
+    kept["action"] = data["action"][0]
+    after_noop = base.step(kept)["next", "observation"]
+    td = restore_sim_state(base, last["sim_state"])
+    td["action"] = data["action"][0]
+    assert torch.equal(after_noop, base.step(td)["next", "observation"])
 
 
 @pytest.mark.parametrize("name", ["Linear", "LunarLanderContinuous"])
@@ -198,7 +203,8 @@ def test_box2d_solver_caches_are_restored_exactly_on_this_build():
 def test_overwriting_seed_and_step_gives_fresh_in_step_randomness(name):
     env = make_env(name, seed=0)
     data = record(env, policy_for(name, env), 20)
-    state, action = data["sim_state"][10], data["action"][10]
+    state = data["sim_state"][10]
+    action = torch.ones_like(data["action"][10])  # fires both LunarLander engines (dispersion acts)
 
     def next_obs(sim_state):
         td = restore_sim_state(env, sim_state)
@@ -233,12 +239,9 @@ def test_restore_sim_state_validates_input():
         restore_sim_state(env, bad_seed)
     with pytest.raises(ValueError, match="sim_state"):
         env.reset(TensorDict(), set_state=True)
-    serial = SerialEnv(2, partial(make_env, "Linear", seed=0))
-    try:
-        with pytest.raises(ValueError, match=r"\[2, 5\]"):
-            restore_sim_state(serial, torch.zeros(5, dtype=torch.float64))
-    finally:
-        serial.close()
+    serial = SerialEnv(2, partial(make_env, "Linear", seed=0))  # validation fails before it starts
+    with pytest.raises(ValueError, match=r"\[2, 5\]"):
+        restore_sim_state(serial, torch.zeros(5, dtype=torch.float64))
     from torchrl.envs import GymEnv
 
     with pytest.raises(ValueError, match="no 'sim_state'"):

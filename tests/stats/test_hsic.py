@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy import stats
+from scipy import integrate, optimize, stats
 
 import c2l_rl.stats.hsic as hsic_module
 from c2l_rl.stats.hsic import (
@@ -110,8 +110,8 @@ def test_feature_path_matches_hsic_test():
     phi = KernelFeatureMap.fit(x, seed=seed_x)(x)
     psi = KernelFeatureMap.fit(y, seed=seed_y)(y)
     via_features = hsic_test_features(phi, psi)
-    assert via_features.statistic == pytest.approx(direct.statistic, rel=1e-4)
-    assert via_features.p_value == pytest.approx(direct.p_value, rel=1e-3)
+    assert via_features.statistic == pytest.approx(direct.statistic, rel=1e-9)
+    assert via_features.p_value == pytest.approx(direct.p_value, rel=1e-9)
     assert direct.reject and via_features.reject
 
 
@@ -129,9 +129,23 @@ def test_many_equals_single_tests(method):
     assert many[0].reject and not many[1].reject
 
 
-def test_three_cumulant_null_matches_simulated_mixture():
+def _mixture_sf(stat: float, weights: np.ndarray) -> float:
+    """Exact P(sum_i w_i z_i^2 > stat) by Imhof's (1961) inversion of the characteristic function."""
+    weights = weights[weights > 1e-12 * weights.max()]
+
+    def integrand(u: float) -> float:
+        theta = 0.5 * np.arctan(weights * u).sum() - 0.5 * stat * u
+        log_rho = 0.25 * np.log1p((weights * u) ** 2).sum()
+        return math.sin(theta) * math.exp(-log_rho) / u
+
+    value, _ = integrate.quad(integrand, 0.0, np.inf, limit=2000, epsabs=1e-13)
+    return 0.5 + value / math.pi
+
+
+def test_three_cumulant_null_matches_exact_mixture_tail():
     # The null is sum_pq lambda_p eta_q z_pq^2 over the eigenvalues of the two feature covariances:
-    # its moments must match the reported ones and its simulated quantiles the three-cumulant tail.
+    # the reported moments must be its moments, and the three-cumulant tail must follow its exact
+    # tail (and beat the two-moment Gamma fit, which is liberal in the far tail).
     n = 2000
     rng = np.random.default_rng(5)
     x, y = (torch.from_numpy(a) for a in _independent_pair(rng, n))
@@ -139,20 +153,20 @@ def test_three_cumulant_null_matches_simulated_mixture():
     seed_x, _, seed_y = hsic_module._spawn_seeds(0, 3)
     fmap_x = KernelFeatureMap.fit(x, num_features=30, seed=seed_x)
     fmap_y = KernelFeatureMap.fit(y, num_features=30, seed=seed_y)
-    eig_x = torch.linalg.eigvalsh(torch.cov(fmap_x(x).double().T, correction=0))
-    eig_y = torch.linalg.eigvalsh(torch.cov(fmap_y(y).double().T, correction=0))
-    weights = torch.outer(eig_x, eig_y).flatten().clamp(min=0) * n / (n - 1)
-    assert result.null_mean == pytest.approx(float(weights.sum()), rel=1e-4)
-    assert result.null_variance == pytest.approx(2 * float((weights**2).sum()), rel=1e-4)
+    eig_x = np.linalg.eigvalsh(np.cov(fmap_x(x).double().numpy().T, bias=True))
+    eig_y = np.linalg.eigvalsh(np.cov(fmap_y(y).double().numpy().T, bias=True))
+    weights = np.outer(eig_x, eig_y).ravel().clip(min=0.0) * n / (n - 1)
+    assert result.null_mean == pytest.approx(weights.sum(), rel=1e-5)
+    assert result.null_variance == pytest.approx(2 * (weights**2).sum(), rel=1e-5)
 
-    z = torch.randn(400_000, weights.numel(), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    draws = z.square_() @ weights
-    centred_x = hsic_module._centre(fmap_x._raw(x.double()), fmap_x._projection)
-    centred_y = hsic_module._centre(fmap_y._raw(y.double()), fmap_y._projection)
-    for q in (0.9, 0.99, 0.999):
-        tail_stat = float(torch.quantile(draws, q))
-        p_value, _, _ = hsic_module._three_cumulant_result(tail_stat, centred_x, centred_y, n)
-        assert p_value == pytest.approx(1 - q, rel=0.15), f"tail {1 - q}: three-cumulant p-value {p_value:.5f}"
+    centred_x, centred_y = hsic_module._centre(fmap_x(x)), hsic_module._centre(fmap_y(y))
+    mean, var = weights.sum(), 2 * (weights**2).sum()
+    for level, tolerance in ((0.05, 0.03), (0.01, 0.05), (0.001, 0.15)):
+        critical = optimize.brentq(lambda s: _mixture_sf(s, weights) - level, mean, mean + 40 * math.sqrt(var))
+        p_value, _, _ = hsic_module._three_cumulant_result(critical, centred_x, centred_y, n)
+        gamma_fit = stats.gamma.sf(critical, mean**2 / var, scale=var / mean)
+        assert p_value == pytest.approx(level, rel=tolerance), f"tail {level}: three-cumulant p-value {p_value:.5f}"
+        assert abs(p_value - level) < abs(gamma_fit - level)
 
 
 def test_constant_input_never_rejects():

@@ -1,0 +1,313 @@
+"""IV regression ``l(.)`` of Stage I: two-stage least squares, linear and on a random-feature sieve.
+
+The AB criterion needs a function ``l`` with ``E[a_t - l(s_t) | z] = 0`` for the candidate
+instrument ``z`` (``s_{t-k}``, possibly with ``a_{t-k-1}``). Ordinary least squares of ``a_t`` on
+``s_t`` is biased when a confounder drives both; two-stage least squares (2SLS) projects the
+regressors on the instruments first and is consistent whenever ``z`` is a valid instrument.
+
+* :class:`LinearIVRegression`: ``l(s) = s B + c`` (centred data with an intercept, any number
+  of action dimensions, ridge-stabilised normal equations).
+* :class:`NonlinearIVRegression`: ``l(s) = phi(s) B + c`` with ``phi(s) = [s, RFF(s)]`` (the
+  linear terms plus random Fourier features of the Gaussian kernel), instrumented by
+  ``psi(z) = [z, RFF(z)]`` with more features than ``phi`` (a sieve 2SLS). It removes the
+  misspecification a linear ``l`` leaves in the residual when the expert is nonlinear.
+
+Both fit on the sample they are tested on: Stage I's residual must be *exactly*
+orthogonal to the instrument's fitted directions, otherwise the estimation error (of order
+``1/sqrt(n)`` and linearly correlated with the instrument) shows up as dependence and
+valid lags get rejected (see :mod:`c2l_rl.stats.ab_criterion`).
+
+Examples:
+    >>> import torch
+    >>> from c2l_rl.stats.iv_regression import LinearIVRegression
+    >>> g = torch.Generator().manual_seed(0)
+    >>> n = 20_000
+    >>> z = torch.randn(n, 1, generator=g)                       # instrument
+    >>> u = torch.randn(n, 1, generator=g)                       # confounder
+    >>> x = z + u + 0.1 * torch.randn(n, 1, generator=g)
+    >>> y = 2.0 * x + 3.0 * u                                    # OLS slope would be 3.5
+    >>> model = LinearIVRegression().fit(x, y, z)
+    >>> round(float(model.coef_), 1)
+    2.0
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from c2l_rl.stats.hsic import KernelFeatureMap
+
+__all__ = ["LinearIVRegression", "NonlinearIVRegression", "two_stage_least_squares"]
+
+
+def _as_matrix(name: str, value) -> torch.Tensor:
+    if isinstance(value, np.ndarray):
+        value = torch.from_numpy(np.ascontiguousarray(value))
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor or numpy array; got {type(value).__name__}.")
+    if value.ndim == 1:
+        value = value[:, None]
+    if value.ndim != 2 or value.shape[1] == 0:
+        raise ValueError(f"{name} must have shape [n] or [n, d] with d >= 1; got {tuple(value.shape)}.")
+    value = value.detach().to(torch.float64)
+    bad = ~torch.isfinite(value)
+    if bool(bad.any()):
+        raise ValueError(f"{name} holds {int(bad.sum())} NaN/inf entries; drop those rows first.")
+    return value
+
+
+def _check_fit_inputs(x, y, z) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    x, y, z = _as_matrix("x", x), _as_matrix("y", y), _as_matrix("z", z)
+    n = x.shape[0]
+    if y.shape[0] != n or z.shape[0] != n:
+        raise ValueError(
+            f"x, y and z must have the same number of rows; got {n}, {y.shape[0]} and {z.shape[0]}."
+        )
+    return x, y, z
+
+
+def _ridge_solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
+    """``(G + ridge * mean(diag G) * I)^{-1} rhs``, via Cholesky with a pseudo-inverse fallback."""
+    scale = float(torch.diagonal(gram).mean()) if gram.numel() else 1.0
+    reg = gram + (ridge * max(scale, 1e-300)) * torch.eye(gram.shape[0], dtype=gram.dtype)
+    try:
+        chol = torch.linalg.cholesky(reg)
+        return torch.cholesky_solve(rhs, chol)
+    except RuntimeError:  # singular even with the ridge (e.g. ridge=0 and collinear columns)
+        return torch.linalg.pinv(reg, hermitian=True) @ rhs
+
+
+def two_stage_least_squares(
+    regressors: torch.Tensor, targets: torch.Tensor, instruments: torch.Tensor, *, ridge: float = 1e-8
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """2SLS on centred design matrices: returns ``(coef [p, dy], first_stage [q, p])``.
+
+    First stage ``X_hat = W Pi`` with ``Pi = (W'W)^{-1} W'X``; second stage
+    ``B = (X_hat'X_hat)^{-1} X_hat'Y`` (both with a relative ridge). The residual
+    ``Y - X B`` is orthogonal to ``X_hat`` (exactly when ``ridge = 0``).
+    """
+    first_stage = _ridge_solve(instruments.T @ instruments, instruments.T @ regressors, ridge)
+    fitted = instruments @ first_stage
+    coef = _ridge_solve(fitted.T @ fitted, fitted.T @ targets, ridge)
+    return coef, first_stage
+
+
+class _IVRegressionBase:
+    """Shared fit / predict logic: subclasses define the bases ``phi(x)`` and ``psi(z)``."""
+
+    def __init__(self, *, ridge: float):
+        if not (isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0):
+            raise ValueError(f"ridge must be a finite number >= 0; got {ridge!r}.")
+        self.ridge = float(ridge)
+        self.coef_: torch.Tensor | None = None
+
+    # bases (fitted in _fit_bases, applied to new rows afterwards) --------------------
+    def _fit_bases(self, x: torch.Tensor, z: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def _x_basis(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _z_basis(self, z: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def fit(self, x, y, z):
+        """Fits ``l`` by 2SLS of ``y`` on ``x`` with instruments ``z``.
+
+        Args:
+            x: regressors ``[n, dx]`` (the current state ``s_t``).
+            y: targets ``[n, dy]`` (the action ``a_t``).
+            z: instruments ``[n, dz]`` (``s_{t-k}``, optionally with ``a_{t-k-1}``).
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: on mismatched rows, NaN/inf, too few rows, or fewer instrument
+                columns than regressors (under-identified).
+        """
+        x, y, z = _check_fit_inputs(x, y, z)
+        self._fit_bases(x, z)
+        X, W = self._x_basis(x), self._z_basis(z)
+        n, p, q = X.shape[0], X.shape[1], W.shape[1]
+        if q < p:
+            raise ValueError(
+                f"Under-identified IV regression: the instruments give {q} columns for {p} regressors. "
+                "An instrument needs at least as many columns as the regressors (add instrument features "
+                "or past actions to the instrument)."
+            )
+        if n <= q + 1:
+            raise ValueError(f"IV regression needs more rows than instrument columns + 1; got n={n}, {q} columns.")
+        self._y_mean = y.mean(0)
+        self.coef_, self.first_stage_ = two_stage_least_squares(X, y - self._y_mean, W, ridge=self.ridge)
+        self.n_features_in_ = x.shape[1]
+        self.n_instruments_in_ = z.shape[1]
+        self.n_targets_ = y.shape[1]
+        return self
+
+    def _check_fitted(self):
+        if self.coef_ is None:
+            raise RuntimeError(f"{type(self).__name__} is not fitted yet; call fit(x, y, z) first.")
+
+    def regressors(self, x) -> torch.Tensor:
+        """The centred regressor basis ``phi(x)`` ``[n, p]`` of the fitted model."""
+        self._check_fitted()
+        x = _as_matrix("x", x)
+        if x.shape[1] != self.n_features_in_:
+            raise ValueError(f"x must have {self.n_features_in_} columns like the fitted data; got {x.shape[1]}.")
+        return self._x_basis(x)
+
+    def instruments(self, z) -> torch.Tensor:
+        """The centred instrument basis ``psi(z)`` ``[n, q]`` of the fitted model."""
+        self._check_fitted()
+        z = _as_matrix("z", z)
+        if z.shape[1] != self.n_instruments_in_:
+            raise ValueError(f"z must have {self.n_instruments_in_} columns like the fitted data; got {z.shape[1]}.")
+        return self._z_basis(z)
+
+    def predict(self, x) -> torch.Tensor:
+        """``l(x)`` ``[n, dy]`` (float64)."""
+        return self.regressors(x) @ self.coef_ + self._y_mean
+
+    def residuals(self, x, y) -> torch.Tensor:
+        """The auxiliary residual ``y - l(x)`` ``[n, dy]`` (float64)."""
+        y = _as_matrix("y", y)
+        return y - self.predict(x)
+
+
+class LinearIVRegression(_IVRegressionBase):
+    """Linear two-stage least squares ``l(s) = s B + c``.
+
+    Data are centred (the intercept ``c`` absorbs the means), the targets may be
+    multivariate (one column per action dimension, sharing the first stage) and both
+    stages solve ridge-stabilised normal equations (``ridge`` times the mean diagonal of
+    the Gram matrix: a numerical safeguard, not a shrinkage prior).
+
+    Keyword Args:
+        ridge: relative ridge of both stages. Defaults to ``1e-8``.
+
+    Attributes (after ``fit``):
+        coef_: ``[dx, dy]`` slope ``B`` (float64).
+        intercept_: ``[dy]`` intercept ``c``.
+        first_stage_: ``[dz, dx]`` first-stage coefficients.
+
+    Examples:
+        >>> import torch
+        >>> from c2l_rl.stats.iv_regression import LinearIVRegression
+        >>> g = torch.Generator().manual_seed(0)
+        >>> z = torch.randn(5000, 2, generator=g)
+        >>> x = z @ torch.tensor([[1.0, 0.5], [0.0, 1.0]]) + torch.randn(5000, 2, generator=g)
+        >>> y = x @ torch.tensor([[1.0], [-2.0]]) + 4.0
+        >>> model = LinearIVRegression().fit(x, y, z)
+        >>> model.coef_.flatten().round(decimals=3).tolist(), round(float(model.intercept_), 3)
+        ([1.0, -2.0], 4.0)
+    """
+
+    def __init__(self, *, ridge: float = 1e-8):
+        super().__init__(ridge=ridge)
+
+    def _fit_bases(self, x, z):
+        self._x_mean, self._z_mean = x.mean(0), z.mean(0)
+
+    def _x_basis(self, x):
+        return x - self._x_mean
+
+    def _z_basis(self, z):
+        return z - self._z_mean
+
+    @property
+    def intercept_(self) -> torch.Tensor:
+        self._check_fitted()
+        return self._y_mean - self._x_mean @ self.coef_
+
+    def __repr__(self) -> str:
+        return f"LinearIVRegression(ridge={self.ridge:g})"
+
+
+class NonlinearIVRegression(_IVRegressionBase):
+    """Sieve 2SLS: ``l(s) = [s, RFF(s)] B + c`` instrumented by ``[z, RFF(z)]``.
+
+    ``RFF`` are random Fourier features of a Gaussian kernel on the z-scored variable
+    (width: median heuristic unless given), drawn by :class:`c2l_rl.stats.hsic.KernelFeatureMap`.
+    Every basis column is standardised, so the ridge treats linear and nonlinear terms
+    alike. The instrument basis must have at least as many columns as the regressor basis;
+    by default it has twice as many random features.
+
+    Keyword Args:
+        num_features: random Fourier features of ``s`` (even). Defaults to 64.
+        num_instrument_features: random Fourier features of ``z`` (even). Defaults to
+            ``2 * num_features``.
+        bandwidth: kernel width on the z-scored scale, or ``"median"``. Defaults to ``"median"``.
+        ridge: relative ridge of both stages. Defaults to ``1e-6``.
+        seed: seeds the random features (``None``: fresh randomness).
+
+    Examples:
+        >>> import torch
+        >>> from c2l_rl.stats.iv_regression import NonlinearIVRegression
+        >>> g = torch.Generator().manual_seed(0)
+        >>> z = torch.randn(20_000, 1, generator=g)
+        >>> u = torch.randn(20_000, 1, generator=g)
+        >>> x = z + 0.5 * u
+        >>> y = torch.sin(2 * x) + u                      # confounded, nonlinear
+        >>> model = NonlinearIVRegression(seed=0).fit(x, y, z)
+        >>> grid = torch.linspace(-1.5, 1.5, 7)[:, None]
+        >>> bool((model.predict(grid) - torch.sin(2 * grid)).abs().max() < 0.15)
+        True
+    """
+
+    def __init__(
+        self,
+        *,
+        num_features: int = 64,
+        num_instrument_features: int | None = None,
+        bandwidth: str | float = "median",
+        ridge: float = 1e-6,
+        seed: int | None = None,
+    ):
+        super().__init__(ridge=ridge)
+        if num_instrument_features is None:
+            num_instrument_features = 2 * num_features
+        for name, value in (("num_features", num_features), ("num_instrument_features", num_instrument_features)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 2 or value % 2:
+                raise ValueError(f"{name} must be an even integer >= 2 (cos/sin pairs); got {value!r}.")
+        self.num_features = num_features
+        self.num_instrument_features = num_instrument_features
+        self.bandwidth = bandwidth
+        self.seed = seed
+
+    def _fit_bases(self, x, z):
+        seeds = np.random.SeedSequence(self.seed).generate_state(2)
+        self._x_map = KernelFeatureMap.fit(
+            x, kind="rff", num_features=self.num_features, bandwidth=self.bandwidth, seed=int(seeds[0])
+        )
+        self._z_map = KernelFeatureMap.fit(
+            z, kind="rff", num_features=self.num_instrument_features, bandwidth=self.bandwidth, seed=int(seeds[1])
+        )
+        self._x_stats = self._standardiser(self._raw(self._x_map, x))
+        self._z_stats = self._standardiser(self._raw(self._z_map, z))
+
+    @staticmethod
+    def _raw(fmap: KernelFeatureMap, v: torch.Tensor) -> torch.Tensor:
+        return torch.cat([v, fmap(v).to(torch.float64)], dim=1)
+
+    @staticmethod
+    def _standardiser(basis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std = basis.mean(0), basis.std(0, correction=0)
+        return mean, torch.where(std > 1e-12, std, torch.ones_like(std))
+
+    def _x_basis(self, x):
+        mean, std = self._x_stats
+        return (self._raw(self._x_map, x) - mean) / std
+
+    def _z_basis(self, z):
+        mean, std = self._z_stats
+        return (self._raw(self._z_map, z) - mean) / std
+
+    def __repr__(self) -> str:
+        return (
+            f"NonlinearIVRegression(num_features={self.num_features}, "
+            f"num_instrument_features={self.num_instrument_features}, bandwidth={self.bandwidth!r}, "
+            f"ridge={self.ridge:g}, seed={self.seed})"
+        )

@@ -1,0 +1,188 @@
+"""Episodes and lagged pairs from demonstration layouts (the input side of Stage I).
+
+Stage I compares each step ``t`` with an earlier step ``t - k`` *of the same episode*.
+:func:`episode_table` turns either demonstration layout into one table of real steps in
+episode-major, time order:
+
+* ``[N, T]`` (torchrl ``split_trajectories`` layout, see ``docs/design.md``): a row may be
+  padded (``("collector", "mask")`` False) and may hold several episodes (a new one starts
+  after every ``("next", "done")``);
+* flat ``[M]`` (a replay buffer, a collector batch): steps carry
+  ``("collector", "traj_ids")`` and are in time order within each trajectory.
+
+Padding and episode ends are never crossed: a step's position ``t`` counts from the start
+of its own episode, and a lagged row ``r - k`` is used only when ``t >= k``.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from c2l_rl.stats.pairs import episode_table
+    >>> data = TensorDict({
+    ...     "observation": torch.arange(8.).reshape(2, 4, 1),
+    ...     "action": torch.zeros(2, 4, 1),
+    ...     ("collector", "mask"): torch.tensor([[True] * 4, [True, True, True, False]]),
+    ... }, batch_size=[2, 4])
+    >>> table = episode_table(data)
+    >>> table.num_steps, table.episode_lengths.tolist()
+    (7, [4, 3])
+    >>> rows = table.lagged_rows(2)
+    >>> table.observation[rows, 0].tolist(), table.observation[rows - 2, 0].tolist()
+    ([2.0, 3.0, 6.0], [0.0, 1.0, 4.0])
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+__all__ = ["EpisodeTable", "episode_table", "DEFAULT_KEYS"]
+
+#: Keys read from a demonstration TensorDict (override any of them with ``keys=``).
+DEFAULT_KEYS: dict[str, NestedKey] = {
+    "observation": "observation",
+    "action": "action",
+    "done": ("next", "done"),
+    "mask": ("collector", "mask"),
+    "traj_ids": ("collector", "traj_ids"),
+}
+
+
+@dataclass(frozen=True)
+class EpisodeTable:
+    """The real steps of a dataset, episode after episode, each in time order.
+
+    Attributes:
+        observation: ``[M, ds]`` float64 ``s_t``.
+        action: ``[M, da]`` float64 ``a_t``.
+        episode: ``[M]`` int64 episode index (0, 1, ...; contiguous, increasing).
+        step: ``[M]`` int64 position ``t`` of the row within its episode.
+        source_index: ``[M]`` int64 position of the row in the flattened input
+            (``i * T + t`` for ``[N, T]`` data), to write results back.
+        episode_lengths: ``[E]`` int64 number of steps of each episode.
+    """
+
+    observation: torch.Tensor
+    action: torch.Tensor
+    episode: torch.Tensor
+    step: torch.Tensor
+    source_index: torch.Tensor
+    episode_lengths: torch.Tensor
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.step.numel())
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.episode_lengths.numel())
+
+    @property
+    def longest_episode(self) -> int:
+        return int(self.episode_lengths.max()) if self.num_episodes else 0
+
+    def lagged_rows(self, lag: int, *, history: int = 0) -> torch.Tensor:
+        """Rows ``r`` whose episode also holds ``r - lag - history`` (i.e. ``t >= lag + history``).
+
+        Rows of one episode are contiguous, so the lagged step of row ``r`` is row ``r - lag``.
+        """
+        if lag < 0 or history < 0:
+            raise ValueError(f"lag and history must be >= 0; got lag={lag}, history={history}.")
+        return torch.nonzero(self.step >= lag + history).flatten()
+
+
+def _get(data: TensorDictBase, key: NestedKey, what: str, required: bool) -> torch.Tensor | None:
+    value = data.get(key, None)
+    if value is None and required:
+        present = sorted(str(k) for k in data.keys(include_nested=True, leaves_only=True))
+        raise ValueError(
+            f"Stage I needs the {what} under key {key!r}, which the data lacks; "
+            f"present keys: {present}. Pass keys={{'{what}': <your key>}} if it is stored elsewhere."
+        )
+    return value
+
+
+def _matrix(name: str, key: NestedKey, value: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    if value.ndim == batch_dims:
+        value = value.unsqueeze(-1)
+    if value.ndim != batch_dims + 1:
+        raise ValueError(
+            f"{name} ({key!r}) must have one feature dimension after the batch dims, i.e. shape "
+            f"[*batch, d]; got shape {tuple(value.shape)}."
+        )
+    value = value.detach().to(torch.float64)
+    return value.reshape(-1, value.shape[-1])
+
+
+def episode_table(data: TensorDictBase, *, keys: dict[str, NestedKey] | None = None) -> EpisodeTable:
+    """Splits a demonstration TensorDict into episodes of real steps.
+
+    Args:
+        data: ``[N, T]`` demonstrations (rows may be padded and may hold several episodes),
+            or flat ``[M]`` steps with ``("collector", "traj_ids")`` in time order within each
+            trajectory.
+
+    Keyword Args:
+        keys: overrides of :data:`DEFAULT_KEYS` (``observation``, ``action``, ``done``,
+            ``mask``, ``traj_ids``). ``done`` and ``mask`` are optional; ``traj_ids`` is
+            required for flat data.
+
+    Returns:
+        An :class:`EpisodeTable`.
+
+    Raises:
+        ValueError: when the data is not ``[N, T]`` or ``[M]``, a required key is missing,
+            shapes disagree, values are NaN/inf, or no real step is left.
+    """
+    if not isinstance(data, TensorDictBase):
+        raise ValueError(f"data must be a TensorDict of demonstrations; got {type(data).__name__}.")
+    k = dict(DEFAULT_KEYS)
+    if keys:
+        unknown = set(keys) - set(DEFAULT_KEYS)
+        if unknown:
+            raise ValueError(f"Unknown entries in keys: {sorted(unknown)}; valid names are {sorted(DEFAULT_KEYS)}.")
+        k.update(keys)
+    batch = data.batch_size
+    if len(batch) not in (1, 2):
+        raise ValueError(
+            f"data must be [N, T] demonstrations or flat [M] steps; got batch size {tuple(batch)}. "
+            "Reshape it (e.g. data.reshape(-1)) and keep ('collector', 'traj_ids')."
+        )
+    nb = len(batch)
+    obs = _matrix("observation", k["observation"], _get(data, k["observation"], "observation", True), nb)
+    act = _matrix("action", k["action"], _get(data, k["action"], "action", True), nb)
+    for name, value in (("observation", obs), ("action", act)):
+        bad = ~torch.isfinite(value)
+        if bool(bad.any()):
+            raise ValueError(f"{name} holds {int(bad.sum())} NaN/inf entries; clean the dataset first.")
+    total = obs.shape[0]
+    done = _get(data, k["done"], "done", False)
+    done = torch.zeros(total, dtype=torch.bool) if done is None else done.reshape(*batch, -1).any(-1).reshape(-1)
+    mask = _get(data, k["mask"], "mask", False)
+    mask = torch.ones(total, dtype=torch.bool) if mask is None else mask.reshape(-1).to(torch.bool)
+    if mask.numel() != total:
+        raise ValueError(f"mask {k['mask']!r} must have shape {tuple(batch)}; got {mask.numel()} entries.")
+    source = torch.arange(total)
+    if nb == 2:
+        # a new episode starts at each row start, after a done step and after padding
+        row_start = (source % batch[1]) == 0
+    else:
+        ids = _get(data, k["traj_ids"], "traj_ids", True).reshape(-1)
+        if ids.numel() != total:
+            raise ValueError(f"traj_ids {k['traj_ids']!r} must have shape [{total}]; got {ids.numel()} entries.")
+        order = torch.sort(ids, stable=True).indices  # group trajectories, keep time order within each
+        obs, act, done, mask, source, ids = obs[order], act[order], done[order], mask[order], source[order], ids[order]
+        row_start = torch.ones(total, dtype=torch.bool)
+        row_start[1:] = ids[1:] != ids[:-1]
+    after_break = torch.zeros(total, dtype=torch.bool)
+    after_break[1:] = done[:-1] | ~mask[:-1]
+    start = (row_start | after_break)[mask]
+    obs, act, source = obs[mask], act[mask], source[mask]
+    if obs.shape[0] == 0:
+        raise ValueError("The data holds no real step: every step is masked out as padding.")
+    episode = torch.cumsum(start.long(), 0) - 1
+    lengths = torch.bincount(episode)
+    first = torch.cumsum(lengths, 0) - lengths
+    step = torch.arange(obs.shape[0]) - first[episode]
+    return EpisodeTable(obs, act, episode, step, source, lengths)
