@@ -247,6 +247,7 @@ class LunarLanderState(SimStateBackend):
         fields += [f"contact{k}_{q}" for k in range(self.MAX_CONTACTS) for q in self._CONTACT_FIELDS]
         fields += ["terrain_seed"]
         self.fields = tuple(fields)
+        self._flags_at = fields.index("leg0_contact")  # leg0, leg1, game_over, prev_shaping, awake
         self._joint_at = fields.index("leg0_joint_impulse_x")
         self._sleep_at = fields.index("lander_sleep_time")
         self._contacts_at = fields.index("contact0_body")
@@ -332,8 +333,8 @@ class LunarLanderState(SimStateBackend):
                 vy * half_h / ll.FPS,
                 angle,
                 20.0 * omega / ll.FPS,
-                1.0 if state[18] else 0.0,
-                1.0 if state[19] else 0.0,
+                1.0 if state[self._flags_at] else 0.0,
+                1.0 if state[self._flags_at + 1] else 0.0,
             ],
             dtype=np.float32,
         )
@@ -348,7 +349,8 @@ class LunarLanderState(SimStateBackend):
             b.transform = ((x, y), angle)
             b.linearVelocity = (vx, vy)
             b.angularVelocity = omega
-        env.prev_shaping = float(state[21])
+        f = self._flags_at
+        env.prev_shaping = float(state[f + 3])
         env.world.Step(0.0, 6 * 30, 2 * 30)  # creates the contacts of the restored pose; no time passes
         width = len(self._CONTACT_FIELDS)
         slots = state[self._contacts_at : self._contacts_at + width * self.MAX_CONTACTS].reshape(-1, width)
@@ -374,8 +376,8 @@ class LunarLanderState(SimStateBackend):
         # touching status changes at the restored pose, in contact-list order; the fresh
         # world's contacts are already up to date (its events fired in the zero step), so
         # replay those events on the recorded flags instead.
-        flags = [bool(state[18]), bool(state[19])]
-        game_over = bool(state[20])
+        flags = [bool(state[f]), bool(state[f + 1])]
+        game_over = bool(state[f + 2])
         for (body, edge), slot in recorded:
             was, now = slot[2] > 0, (body, edge) in touching_now
             if was == now:
@@ -386,7 +388,7 @@ class LunarLanderState(SimStateBackend):
                 flags[body - 1] = now
         env.legs[0].ground_contact, env.legs[1].ground_contact = flags
         env.game_over = game_over
-        if not state[22]:
+        if not state[f + 4]:
             for b in bodies:
                 b.awake = False
         if self._layout is not None:

@@ -259,15 +259,19 @@ def _median_bandwidth(z: torch.Tensor, generator: torch.Generator) -> float:
     m = z.shape[0]
     norms = (z * z).sum(dim=1)
     sq = torch.addmm(norms[None, :], z, z.T, alpha=-2.0).add_(norms[:, None]).clamp_(min=0.0)
-    pairs = sq.numpy()[np.triu_indices(m, 1)]  # each unordered pair once
-    k = (pairs.size - 1) // 2  # lower median, as torch.median
-    median_sq = float(np.partition(pairs, k)[k])
+    # Sorted, the full matrix is m diagonal entries (set to -1) then every pair's distance twice, so
+    # the lower median of the m(m-1)/2 pairs sits at index m + 2 * ((pairs - 1) // 2): no gather needed.
+    flat = sq.fill_diagonal_(-1.0).numpy().reshape(-1)
+    position = m + 2 * ((m * (m - 1) // 2 - 1) // 2)
+    flat.partition(position)
+    median_sq = float(flat[position])
     if median_sq <= 1e-12:  # more than half the pairs tie (discrete data): use the distinct pairs
-        positive = pairs[pairs > 1e-12]
+        positive = flat[flat > 1e-12]  # each pair twice, which leaves the lower median unchanged
         if positive.size == 0:  # constant data: every width gives the same (constant) features
             return 1.0
-        k = (positive.size - 1) // 2
-        median_sq = float(np.partition(positive, k)[k])
+        position = (positive.size - 1) // 2
+        positive.partition(position)
+        median_sq = float(positive[position])
     return math.sqrt(median_sq)
 
 

@@ -1,0 +1,494 @@
+r"""Stage I: find a valid instrumental-variable lag with the AB criterion (``find_valid_iv``).
+
+For each candidate lag ``k = 1..max_lag`` the auxiliary residual ``R = a_t - l(s_t)`` is
+formed with ``l`` fitted by IV regression (:mod:`c2l_rl.stats.iv_regression`) using the
+candidate instrument ``z_t``, and ``R`` is tested for independence of ``z_t``. The first lag
+whose test does not reject is returned: under k-TCN confounding with persistence ``d``,
+``s_{t-k}`` is a valid instrument exactly when ``k >= d - 1``.
+
+What is tested (choices that decide calibration and power; measured in
+``benchmarks/bench_stage1.py`` and ``tests/stats/test_ab_criterion.py``):
+
+* **The candidate instrument** ``z_t``: ``instrument="state"`` is the paper's criterion,
+  ``z_t = s_{t-k}``. The default ``instrument="state_action"`` uses
+  ``z_t = (s_{t-k}, a_{t-k-1})``: the action that produced ``s_{t-k}`` carries the
+  confounders ``u_{t-k-1}, ...`` undiluted by the dynamics, and under the C2L model it is a
+  valid instrument exactly when ``s_{t-k}`` is (its confounders end where ``s_{t-k}``'s do),
+  so the null and the alternative are the same hypotheses, ``k >= d - 1`` and ``k < d - 1``.
+  With two instrument blocks the IV regression is over-identified, which also makes
+  invalid lags detectable through second moments (a Sargan-Hansen over-identification
+  test), even when every noise is Gaussian, where the paper's single-state criterion is
+  provably blind (its Lemma 1; see ``tests/stats/test_ab_criterion.py``).
+* **The independence test** (``test="combined"``): an HSIC test of ``R`` against ``z``
+  (Nyström features from :class:`c2l_rl.stats.hsic.KernelFeatureMap`) and, when the
+  regression is over-identified, the over-identification (moment) test of
+  ``E[z R] = 0``; their Bonferroni combination ``min(1, 2 min(p_hsic, p_moment))``.
+* **A null for serially dependent pairs.** Consecutive pairs of one trajectory are not
+  independent (``R_t`` is a moving average of confounders, ``z_t`` an autoregression), and
+  the i.i.d. HSIC null then rejects valid lags far too often (measured: 41% of the time at
+  level 0.05). Both tests therefore estimate their null from block sums: each trajectory is
+  cut into blocks of ``block_length`` consecutive pairs, block sums of the statistic's
+  summands are treated as independent, and the null's cumulants are unbiased
+  U-statistics of the blocks (HSIC: ``sum lambda chi2_1`` matched to three cumulants; moment
+  test: a Wald statistic against an F law with the number of blocks as denominator degrees
+  of freedom).
+* **Fitted on the tested sample.** ``l`` is fitted on the very pairs it is tested on, so the
+  residual is exactly orthogonal to the fitted instrument directions; the moment test
+  accounts for the estimation of ``l`` through its influence function.
+
+Default level: ``alpha = 0.01``. The procedure stops at the first lag it does not reject, so
+its exact-lag accuracy is at most ``1 - alpha`` (a false rejection at the valid lag moves
+the answer to a later, still valid, lag); ``0.01`` caps that loss at 1% while the invalid
+lags of the benchmark systems are rejected with p-values far below it.
+
+Examples:
+    >>> import torch
+    >>> from c2l_rl.stats.ab_criterion import find_valid_iv
+    >>> from c2l_rl.stats._synthetic import linear_tcn_demonstrations
+    >>> data = linear_tcn_demonstrations(num_trajectories=10, max_steps=400, duration=3,
+    ...                                  distribution="laplace", seed=0)
+    >>> result = find_valid_iv(data, max_lag=4, seed=0)
+    >>> result.lag                       # d - 1 = 2
+    2
+    >>> [bool(p <= result.alpha) for p in result.p_values]
+    [True, False, False, False]
+"""
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy import stats as _sps
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from c2l_rl.stats.hsic import KernelFeatureMap, hsic_test_features
+from c2l_rl.stats.iv_regression import LinearIVRegression, NonlinearIVRegression, _IVRegressionBase, _ridge_solve
+from c2l_rl.stats.pairs import EpisodeTable, episode_table
+
+__all__ = ["DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "LagTest", "find_valid_iv"]
+
+#: Default level of each lag's test.
+DEFAULT_ALPHA = 0.01
+#: Accepted ``instrument`` values.
+INSTRUMENTS = ("state_action", "state")
+#: Accepted ``test`` values.
+TESTS = ("combined", "hsic", "moment")
+#: HSIC options and their defaults (``hsic=`` overrides any of them).
+HSIC_DEFAULTS = {
+    "method": "nystrom",  # feature map: "nystrom" or "rff"
+    "num_features": 100,  # instrument features (landmarks / cos-sin columns)
+    "residual_features": 32,  # residual features
+    "bandwidth": "median",
+    "null": "block",  # "block" (serially dependent pairs) or "iid" (c2l_rl.stats.hsic's own null)
+}
+#: Fewest blocks the block nulls accept.
+MIN_BLOCKS = 10
+#: The default block length keeps at most this many blocks (the HSIC null costs O(blocks^2)).
+MAX_BLOCKS = 500
+#: Eigenvalues of the moment test's covariance below this fraction of the largest are dropped.
+_RANK_RTOL = 1e-10
+
+
+@dataclass(frozen=True)
+class LagTest:
+    """The test of one candidate lag.
+
+    Attributes:
+        lag: ``k``.
+        num_pairs: pairs ``(s_t, a_t, z_t)`` used.
+        num_blocks: blocks of the serial-dependence null.
+        p_value: the lag's p-value (Bonferroni combination of the tests that ran).
+        reject: ``p_value <= alpha``.
+        hsic_statistic: ``n ||C_{R z}||_F^2`` of the feature cross-covariance (``nan`` if not run).
+        hsic_p_value: p-value of the HSIC test (``nan`` if not run).
+        moment_statistic: Wald statistic of ``E[z R] = 0`` (``nan`` if not run).
+        moment_df: its degrees of freedom (0 if it did not run).
+        moment_p_value: its p-value (``nan`` if not run).
+    """
+
+    lag: int
+    num_pairs: int
+    num_blocks: int
+    p_value: float
+    reject: bool
+    hsic_statistic: float
+    hsic_p_value: float
+    moment_statistic: float
+    moment_df: int
+    moment_p_value: float
+
+
+@dataclass(frozen=True)
+class IVSearchResult:
+    """Outcome of :func:`find_valid_iv`.
+
+    Attributes:
+        lag: the first lag not rejected, or ``None`` when every tested lag was rejected.
+        alpha: level of each lag's test.
+        tests: one :class:`LagTest` per tested lag, in order.
+        regression: ``"linear"``, ``"nonlinear"`` or the repr of the regression template.
+        instrument: ``"state_action"`` or ``"state"``.
+        test: ``"combined"``, ``"hsic"`` or ``"moment"``.
+        block_length: pairs per block of the serial-dependence null.
+    """
+
+    lag: int | None
+    alpha: float
+    tests: tuple[LagTest, ...]
+    regression: str
+    instrument: str
+    test: str
+    block_length: int
+
+    @property
+    def lags(self) -> list[int]:
+        return [t.lag for t in self.tests]
+
+    @property
+    def p_values(self) -> list[float]:
+        return [t.p_value for t in self.tests]
+
+    @property
+    def statistics(self) -> list[float]:
+        """HSIC statistics per lag (the moment test's are in :attr:`tests`)."""
+        return [t.hsic_statistic for t in self.tests]
+
+    @property
+    def num_pairs(self) -> list[int]:
+        return [t.num_pairs for t in self.tests]
+
+    def table(self) -> str:
+        """A per-lag table (p-values, statistics, decisions); the chosen lag is marked."""
+        head = f"{'lag':>4} {'pairs':>8} {'p-value':>10} {'HSIC stat':>11} {'HSIC p':>10} {'moment W':>10} {'df':>4} {'moment p':>10}  decision"
+        lines = [head, "-" * len(head)]
+
+        def fmt(v: float, spec: str) -> str:
+            return f"{'-':>{spec[:-3] if spec.endswith('.3g') else spec}}" if math.isnan(v) else format(v, spec)
+
+        for t in self.tests:
+            decision = "reject" if t.reject else "accept"
+            if t.lag == self.lag:
+                decision += "  <- instrument s_{t-%d}" % t.lag
+            lines.append(
+                f"{t.lag:>4} {t.num_pairs:>8} {t.p_value:>10.3g} {fmt(t.hsic_statistic, '11.4g')} "
+                f"{fmt(t.hsic_p_value, '10.3g')} {fmt(t.moment_statistic, '10.4g')} {t.moment_df:>4} "
+                f"{fmt(t.moment_p_value, '10.3g')}  {decision}"
+            )
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        chosen = "None (every lag rejected)" if self.lag is None else str(self.lag)
+        return (
+            f"IVSearchResult(lag={chosen}, alpha={self.alpha:g}, regression={self.regression!r}, "
+            f"instrument={self.instrument!r}, test={self.test!r}, block_length={self.block_length})\n"
+            + self.table()
+        )
+
+
+# ------------------------------------------------------------------------------------- helpers
+
+
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}.")
+    return int(value)
+
+
+def _resolve_hsic(hsic) -> dict:
+    options = dict(HSIC_DEFAULTS)
+    if hsic is None:
+        return options
+    if isinstance(hsic, str):
+        hsic = {"method": hsic}
+    if not isinstance(hsic, dict):
+        raise ValueError(f"hsic must be None, a method name or a dict of options {sorted(HSIC_DEFAULTS)}; got {hsic!r}.")
+    unknown = set(hsic) - set(HSIC_DEFAULTS)
+    if unknown:
+        raise ValueError(f"Unknown hsic options {sorted(unknown)}; valid ones are {sorted(HSIC_DEFAULTS)}.")
+    options.update(hsic)
+    if options["method"] not in ("nystrom", "rff"):
+        raise ValueError(
+            f"hsic method must be 'nystrom' or 'rff' (linear-time feature tests); got {options['method']!r}."
+        )
+    if options["null"] not in ("block", "iid"):
+        raise ValueError(f"hsic null must be 'block' or 'iid'; got {options['null']!r}.")
+    return options
+
+
+def _make_regression(regression, seed: int) -> _IVRegressionBase:
+    if isinstance(regression, _IVRegressionBase):
+        model = copy.deepcopy(regression)
+        if isinstance(model, NonlinearIVRegression) and model.seed is None:
+            model.seed = seed
+        return model
+    if regression == "linear":
+        return LinearIVRegression()
+    if regression == "nonlinear":
+        return NonlinearIVRegression(seed=seed)
+    raise ValueError(
+        f"regression must be 'linear', 'nonlinear' or an (unfitted) LinearIVRegression / "
+        f"NonlinearIVRegression to copy; got {regression!r}."
+    )
+
+
+def _instrument_series(table: EpisodeTable, instrument: str) -> tuple[torch.Tensor, int]:
+    """The per-row instrument variable ``x_r`` (so that ``z_t = x_{t-k}``) and its history length."""
+    if instrument == "state":
+        return table.observation, 0
+    previous = torch.zeros_like(table.action)
+    previous[1:] = table.action[:-1]
+    previous[table.step == 0] = 0.0  # never used: rows with step 0 are excluded by history=1
+    return torch.cat([table.observation, previous], dim=1), 1
+
+
+def _blocks(table: EpisodeTable, rows: torch.Tensor, offset: int, block_length: int) -> torch.Tensor:
+    """Block index of each row: each episode's rows cut into ``max(1, L // block_length)`` near-equal blocks."""
+    episode = table.episode[rows]
+    pos = table.step[rows] - offset  # 0.. within the episode (rows are steps >= offset, contiguous)
+    length = (table.episode_lengths - offset).clamp(min=0)[episode]
+    per_episode = (table.episode_lengths - offset).clamp(min=0) // block_length
+    per_episode = per_episode.clamp(min=1) * (table.episode_lengths > offset)
+    first_block = torch.cumsum(per_episode, 0) - per_episode
+    local = (pos * per_episode[episode]) // length
+    return first_block[episode] + local
+
+
+def _serial_hsic(phi: torch.Tensor, psi: torch.Tensor, block: torch.Tensor) -> tuple[float, float]:
+    """HSIC statistic ``n ||Phi_c' Psi_c / n||^2`` and its p-value under a block (serial-dependence) null.
+
+    The summands ``phi_t psi_t'`` are summed over blocks of consecutive pairs; the block sums
+    ``Y_j`` are treated as independent, so ``sqrt(n) vec C`` is approximately normal with
+    covariance ``Omega = sum_j E[Y_j Y_j'] / n`` and the statistic is ``sum eig(Omega) chi2_1``.
+    Its cumulants ``2^(r-1) (r-1)! tr(Omega^r)`` are estimated without bias from distinct
+    blocks (U-statistics of the block Gram matrix) and matched by ``a + b chi2_nu``.
+    """
+    n = phi.shape[0]
+    phi = phi - phi.mean(0)
+    psi = psi - psi.mean(0)
+    cross = (phi.T @ psi).double() / n
+    stat = n * float((cross * cross).sum())
+    sizes = torch.bincount(block)
+    nb = sizes.numel()
+    start = torch.cumsum(sizes, 0) - sizes
+    pos = torch.arange(n) - start[block]
+    width = int(sizes.max())
+    padded_phi = phi.new_zeros(nb, width, phi.shape[1])
+    padded_psi = psi.new_zeros(nb, width, psi.shape[1])
+    padded_phi[block, pos] = phi
+    padded_psi[block, pos] = psi
+    sums = torch.bmm(padded_phi.transpose(1, 2), padded_psi).reshape(nb, -1).double()
+    sizes_f = sizes.double()
+    sums -= sizes_f[:, None] * cross.reshape(1, -1)
+    gram = sums @ sums.T
+    diag = torch.diagonal(gram).clone()
+    off = gram - torch.diag(diag)
+    s1, s2, s3 = float(sizes_f.sum()), float((sizes_f**2).sum()), float((sizes_f**3).sum())
+    t1 = float(diag.sum()) / s1
+    t2 = float((off * off).sum()) / (s1 * s1 - s2)
+    t3 = float(((off @ off) * off).sum()) / (s1**3 - 3 * s1 * s2 + 2 * s3)
+    k1, k2, k3 = t1, 2.0 * t2, 8.0 * t3
+    if not (k1 > 0 and k2 > 0):
+        return stat, 1.0
+    if k3 <= 0:  # skewness not estimable: two-moment Gamma law
+        return stat, float(_sps.gamma.sf(stat, k1 * k1 / k2, scale=k2 / k1))
+    b = k3 / (4.0 * k2)
+    nu = 8.0 * k2**3 / k3**2
+    return stat, float(_sps.chi2.sf((stat - (k1 - b * nu)) / b, nu))
+
+
+def _moment_test(
+    model: _IVRegressionBase,
+    x: torch.Tensor,
+    z: torch.Tensor,
+    residual: torch.Tensor,
+    block: torch.Tensor,
+) -> tuple[float, int, float]:
+    """Over-identification test of ``E[z R] = 0`` with a block covariance.
+
+    The fitted residual is ``R = R0 - phi(s) (B_hat - B)``, so the moment ``z' R / n`` has
+    influence ``h_t = (z_t - Gamma x_hat_t) R_t`` with ``Gamma = (Z'X)(X_hat'X_hat)^{-1}``
+    (``X``: regressor basis, ``X_hat``: its first-stage fit). ``W = n h_bar' Omega^+ h_bar``
+    with ``Omega`` the block covariance of ``h``; ``W (B - r) / (r (B - 1))`` is compared with
+    ``F(r, B - r)`` (``B`` blocks, ``r`` the rank of ``Omega``). Returns ``(W, r, p)``.
+    """
+    n = x.shape[0]
+    zc = z - z.mean(0)
+    zc = zc / zc.std(0, correction=0).clamp(min=1e-300)
+    rstd = residual.std(0, correction=0)
+    keep = rstd > 1e-12 * rstd.max().clamp(min=1e-300)
+    r = residual[:, keep] / rstd[keep]
+    X = model.regressors(x)
+    X_hat = model.instruments(z) @ model.first_stage_
+    gamma_t = _ridge_solve(X_hat.T @ X_hat, X.T @ zc, 1e-10)  # Gamma' [p, dz]
+    score = zc - X_hat @ gamma_t
+    h = (score[:, :, None] * r[:, None, :]).reshape(n, -1)
+    h_bar = h.mean(0)
+    nb = int(block.max()) + 1
+    sums = torch.zeros(nb, h.shape[1], dtype=h.dtype).index_add_(0, block, h)
+    sizes = torch.bincount(block, minlength=nb).to(h.dtype)
+    sums -= sizes[:, None] * h_bar[None, :]
+    omega = sums.T @ sums / n
+    eigval, eigvec = torch.linalg.eigh(omega)
+    good = eigval > _RANK_RTOL * eigval[-1].clamp(min=1e-300)
+    rank = int(good.sum())
+    if rank == 0 or nb - rank < 5:
+        return math.nan, 0, math.nan
+    proj = eigvec[:, good].T @ h_bar
+    wald = n * float((proj * proj / eigval[good]).sum())
+    f_stat = wald * (nb - rank) / (rank * (nb - 1.0))
+    return wald, rank, float(_sps.f.sf(f_stat, rank, nb - rank))
+
+
+# ------------------------------------------------------------------------------------- public API
+
+
+def find_valid_iv(
+    data: TensorDictBase,
+    *,
+    max_lag: int,
+    alpha: float | None = None,
+    regression="linear",
+    instrument: str = "state_action",
+    test: str = "combined",
+    hsic: dict | str | None = None,
+    block_length: int | None = None,
+    keys: dict[str, NestedKey] | None = None,
+    seed: int | None = None,
+) -> IVSearchResult:
+    """Finds the smallest valid instrument lag ``k`` in ``1..max_lag`` with the AB criterion.
+
+    Args:
+        data: demonstrations, ``[N, T]`` (``observation``, ``action``, optional
+            ``("next", "done")`` and ``("collector", "mask")``) or flat ``[M]`` with
+            ``("collector", "traj_ids")`` (see :func:`c2l_rl.stats.pairs.episode_table`).
+
+    Keyword Args:
+        max_lag: ``w``, the largest lag tested (``>= 1`` and below the longest episode).
+        alpha: level of each lag's test. ``None`` uses :data:`DEFAULT_ALPHA` (0.01; module docstring).
+        regression: ``"linear"`` (2SLS), ``"nonlinear"`` (sieve 2SLS on random features, for
+            nonlinear experts) or an unfitted :class:`~c2l_rl.stats.iv_regression.LinearIVRegression` /
+            :class:`~c2l_rl.stats.iv_regression.NonlinearIVRegression` to copy per lag.
+        instrument: ``"state_action"`` (``z = (s_{t-k}, a_{t-k-1})``, default) or ``"state"``
+            (``z = s_{t-k}``, the paper's criterion).
+        test: ``"combined"`` (HSIC and, when over-identified, the moment test; Bonferroni),
+            ``"hsic"`` or ``"moment"``.
+        hsic: options of the HSIC test, a dict over :data:`HSIC_DEFAULTS` (``method``,
+            ``num_features``, ``residual_features``, ``bandwidth``, ``null``) or a method name.
+        block_length: consecutive pairs per block of the serial-dependence nulls. ``None``:
+            ``max(50, 5 * max_lag)``, raised so that there are at most :data:`MAX_BLOCKS` blocks.
+        keys: overrides of the data keys (:data:`c2l_rl.stats.pairs.DEFAULT_KEYS`).
+        seed: seeds the random features; the same seed reproduces every number.
+
+    Returns:
+        An :class:`IVSearchResult`: ``.lag`` (``None`` with a warning when every lag is
+        rejected), ``.p_values``, ``.statistics``, ``.num_pairs``, ``.table()``.
+
+    Raises:
+        ValueError: for ``max_lag < 1``, ``max_lag >=`` the longest episode, missing keys,
+            NaN/inf, a lag with too few usable pairs (lagged pairs never cross an episode end
+            or padding), or invalid options.
+    """
+    max_lag = _check_int("max_lag", max_lag, 1)
+    if alpha is None:
+        alpha = DEFAULT_ALPHA
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0.0 < float(alpha) < 1.0:
+        raise ValueError(f"alpha must be a level in (0, 1), e.g. 0.01, or None for the default; got {alpha!r}.")
+    alpha = float(alpha)
+    if instrument not in INSTRUMENTS:
+        raise ValueError(f"instrument must be one of {INSTRUMENTS}; got {instrument!r}.")
+    if test not in TESTS:
+        raise ValueError(f"test must be one of {TESTS}; got {test!r}.")
+    options = _resolve_hsic(hsic)
+    if seed is not None:
+        _check_int("seed", seed, 0)
+    _make_regression(regression, 0)  # validates early
+    table = episode_table(data, keys=keys)
+    if max_lag >= table.longest_episode:
+        raise ValueError(
+            f"max_lag={max_lag} must be below the longest episode ({table.longest_episode} steps): a lag k needs "
+            f"steps t >= k of the same episode. Lower max_lag or collect longer trajectories."
+        )
+    series, history = _instrument_series(table, instrument)
+    n_max = int(table.lagged_rows(1, history=history).numel())
+    if block_length is None:
+        block_length = max(50, 5 * max_lag, math.ceil(n_max / MAX_BLOCKS))
+    block_length = _check_int("block_length", block_length, 1)
+
+    seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(2 + 2 * max_lag)]
+    eligible = table.step >= history
+    feature_map = KernelFeatureMap.fit(
+        series[eligible], kind=options["method"], num_features=min(options["num_features"], int(eligible.sum())),
+        bandwidth=options["bandwidth"], seed=seeds[0],
+    )
+    need_hsic = test in ("combined", "hsic")
+    psi_all = feature_map(series) if need_hsic else None
+    regression_name = regression if isinstance(regression, str) else repr(regression)
+
+    tests = []
+    for k in range(1, max_lag + 1):
+        rows = table.lagged_rows(k, history=history)
+        n = int(rows.numel())
+        min_pairs = max(50, 4 * (series.shape[1] + 1))
+        if n < min_pairs:
+            raise ValueError(
+                f"Lag {k} has {n} usable pairs (pairs never cross an episode end or padding and need "
+                f"t >= {k + history}); at least {min_pairs} are needed. Lower max_lag or collect more/longer trajectories."
+            )
+        block = _blocks(table, rows, k + history, block_length)
+        num_blocks = int(block.max()) + 1
+        if num_blocks < MIN_BLOCKS:
+            raise ValueError(
+                f"Lag {k}: {n} pairs make only {num_blocks} blocks of {block_length}; the serial-dependence null "
+                f"needs >= {MIN_BLOCKS}. Pass a smaller block_length or use more trajectories."
+            )
+        x, y, z = table.observation[rows], table.action[rows], series[rows - k]
+        model = _make_regression(regression, seeds[2 + 2 * k - 2]).fit(x, y, z)
+        residual = model.residuals(x, y)
+
+        hsic_stat = hsic_p = math.nan
+        if need_hsic:
+            res_map = KernelFeatureMap.fit(
+                residual, kind=options["method"], num_features=min(options["residual_features"], n),
+                bandwidth=options["bandwidth"], seed=seeds[2 + 2 * k - 1],
+            )
+            phi, psi = res_map(residual), psi_all[rows - k]
+            if options["null"] == "block":
+                hsic_stat, hsic_p = _serial_hsic(phi, psi, block)
+            else:
+                r = hsic_test_features(phi, psi, alpha=alpha)
+                hsic_stat, hsic_p = r.statistic, r.p_value
+        moment_stat, moment_df, moment_p = math.nan, 0, math.nan
+        if test in ("combined", "moment"):
+            moment_stat, moment_df, moment_p = _moment_test(model, x, z, residual, block)
+        ran = [p for p in (hsic_p, moment_p) if not math.isnan(p)]
+        if not ran:
+            raise ValueError(
+                f"Lag {k}: no test could run (test={test!r}; the moment test needs an over-identified regression "
+                f"and more blocks than moments). Use test='combined' or 'hsic'."
+            )
+        p_value = min(1.0, len(ran) * min(ran))
+        tests.append(
+            LagTest(
+                lag=k, num_pairs=n, num_blocks=num_blocks, p_value=p_value, reject=p_value <= alpha,
+                hsic_statistic=hsic_stat, hsic_p_value=hsic_p, moment_statistic=moment_stat,
+                moment_df=moment_df, moment_p_value=moment_p,
+            )
+        )
+    lag = next((t.lag for t in tests if not t.reject), None)
+    if lag is None:
+        warnings.warn(
+            f"find_valid_iv: every lag 1..{max_lag} was rejected at alpha={alpha:g}; returning lag=None. "
+            "Either the confounding persists longer than max_lag (raise it), or the residual depends on the "
+            "state whatever the lag: a misspecified l (try regression='nonlinear'), clipped or multiplicative "
+            "noise (the criterion assumes a_t = pi(s_t) + additive noise).",
+            stacklevel=2,
+        )
+    return IVSearchResult(
+        lag=lag, alpha=alpha, tests=tuple(tests), regression=regression_name, instrument=instrument,
+        test=test, block_length=block_length,
+    )
