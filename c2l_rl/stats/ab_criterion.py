@@ -67,7 +67,13 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from c2l_rl.stats.hsic import KernelFeatureMap, hsic_test_features
-from c2l_rl.stats.iv_regression import LinearIVRegression, NonlinearIVRegression, _IVRegressionBase, _ridge_solve
+from c2l_rl.stats.iv_regression import (
+    IVFitDesign,
+    LinearIVRegression,
+    NonlinearIVRegression,
+    _IVRegressionBase,
+    _ridge_solve,
+)
 from c2l_rl.stats.pairs import EpisodeTable, episode_table
 
 __all__ = ["DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "LagTest", "find_valid_iv"]
@@ -89,7 +95,7 @@ HSIC_DEFAULTS = {
 #: Fewest blocks the block nulls accept.
 MIN_BLOCKS = 10
 #: The default block length keeps at most this many blocks (the HSIC null costs O(blocks^2)).
-MAX_BLOCKS = 500
+MAX_BLOCKS = 300
 #: Eigenvalues of the moment test's covariance below this fraction of the largest are dropped.
 _RANK_RTOL = 1e-10
 
@@ -246,51 +252,53 @@ def _instrument_series(table: EpisodeTable, instrument: str) -> tuple[torch.Tens
     return torch.cat([table.observation, previous], dim=1), 1
 
 
-def _blocks(table: EpisodeTable, rows: torch.Tensor, offset: int, block_length: int) -> torch.Tensor:
-    """Block index of each row: each episode's rows cut into ``max(1, L // block_length)`` near-equal blocks."""
+def _col_mean(x: torch.Tensor) -> torch.Tensor:
+    """Column means of a tall matrix as one matrix-vector product (much faster than ``mean(0)``)."""
+    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
+
+
+def _block_members(table: EpisodeTable, rows: torch.Tensor, offset: int, block_length: int) -> torch.Tensor:
+    """``[num_blocks, block_length]`` positions (into ``rows``) of blocks of consecutive pairs.
+
+    Each episode's pairs are cut into ``L // block_length`` blocks from its start; the last
+    ``L mod block_length`` pairs of an episode are left out of the null's estimate (it is a
+    per-pair rate, so this costs no bias), which keeps every block the same size.
+    """
     episode = table.episode[rows]
-    pos = table.step[rows] - offset  # 0.. within the episode (rows are steps >= offset, contiguous)
-    length = (table.episode_lengths - offset).clamp(min=0)[episode]
-    per_episode = (table.episode_lengths - offset).clamp(min=0) // block_length
-    per_episode = per_episode.clamp(min=1) * (table.episode_lengths > offset)
-    first_block = torch.cumsum(per_episode, 0) - per_episode
-    local = (pos * per_episode[episode]) // length
-    return first_block[episode] + local
+    pos = table.step[rows] - offset  # 0, 1, ... within the episode (rows are its steps >= offset)
+    usable = ((table.episode_lengths - offset).clamp(min=0) // block_length) * block_length
+    return torch.nonzero(pos < usable[episode]).flatten().reshape(-1, block_length)
 
 
-def _serial_hsic(phi: torch.Tensor, psi: torch.Tensor, block: torch.Tensor) -> tuple[float, float]:
+def _block_outer_sums(a: torch.Tensor, b: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
+    """``[num_blocks, p * q]``: per block, the sum over its rows of ``a_t b_t'``, flattened."""
+    return torch.bmm(a[members].transpose(1, 2), b[members]).reshape(members.shape[0], -1)
+
+
+def _serial_hsic(phi: torch.Tensor, psi: torch.Tensor, members: torch.Tensor) -> tuple[float, float]:
     """HSIC statistic ``n ||Phi_c' Psi_c / n||^2`` and its p-value under a block (serial-dependence) null.
 
     The summands ``phi_t psi_t'`` are summed over blocks of consecutive pairs; the block sums
     ``Y_j`` are treated as independent, so ``sqrt(n) vec C`` is approximately normal with
-    covariance ``Omega = sum_j E[Y_j Y_j'] / n`` and the statistic is ``sum eig(Omega) chi2_1``.
-    Its cumulants ``2^(r-1) (r-1)! tr(Omega^r)`` are estimated without bias from distinct
-    blocks (U-statistics of the block Gram matrix) and matched by ``a + b chi2_nu``.
+    covariance ``Omega = E[Y_j Y_j'] / b`` (``b`` pairs per block) and the statistic is
+    ``sum eig(Omega) chi2_1``. Its cumulants ``2^(r-1) (r-1)! tr(Omega^r)`` are estimated
+    without bias from distinct blocks (U-statistics of the block Gram matrix) and matched by
+    ``a + b chi2_nu``.
     """
     n = phi.shape[0]
-    phi = phi - phi.mean(0)
-    psi = psi - psi.mean(0)
+    phi = phi - _col_mean(phi)
+    psi = psi - _col_mean(psi)
     cross = (phi.T @ psi).double() / n
     stat = n * float((cross * cross).sum())
-    sizes = torch.bincount(block)
-    nb = sizes.numel()
-    start = torch.cumsum(sizes, 0) - sizes
-    pos = torch.arange(n) - start[block]
-    width = int(sizes.max())
-    padded_phi = phi.new_zeros(nb, width, phi.shape[1])
-    padded_psi = psi.new_zeros(nb, width, psi.shape[1])
-    padded_phi[block, pos] = phi
-    padded_psi[block, pos] = psi
-    sums = torch.bmm(padded_phi.transpose(1, 2), padded_psi).reshape(nb, -1).double()
-    sizes_f = sizes.double()
-    sums -= sizes_f[:, None] * cross.reshape(1, -1)
+    nb, width = members.shape
+    sums = _block_outer_sums(phi, psi, members).double()
+    sums -= width * cross.reshape(1, -1)
     gram = sums @ sums.T
     diag = torch.diagonal(gram).clone()
     off = gram - torch.diag(diag)
-    s1, s2, s3 = float(sizes_f.sum()), float((sizes_f**2).sum()), float((sizes_f**3).sum())
-    t1 = float(diag.sum()) / s1
-    t2 = float((off * off).sum()) / (s1 * s1 - s2)
-    t3 = float(((off @ off) * off).sum()) / (s1**3 - 3 * s1 * s2 + 2 * s3)
+    t1 = float(diag.sum()) / (nb * width)
+    t2 = float((off * off).sum()) / (nb * (nb - 1.0) * width**2)
+    t3 = float(((off @ off) * off).sum()) / (nb * (nb - 1.0) * (nb - 2.0) * width**3)
     k1, k2, k3 = t1, 2.0 * t2, 8.0 * t3
     if not (k1 > 0 and k2 > 0):
         return stat, 1.0
@@ -301,40 +309,42 @@ def _serial_hsic(phi: torch.Tensor, psi: torch.Tensor, block: torch.Tensor) -> t
     return stat, float(_sps.chi2.sf((stat - (k1 - b * nu)) / b, nu))
 
 
-def _moment_test(
-    model: _IVRegressionBase,
-    x: torch.Tensor,
-    z: torch.Tensor,
-    residual: torch.Tensor,
-    block: torch.Tensor,
-) -> tuple[float, int, float]:
+def _principal_basis(gram: torch.Tensor) -> torch.Tensor:
+    """Orthonormal basis ``[d, r]`` of the non-degenerate directions of a PSD Gram matrix."""
+    eigval, eigvec = torch.linalg.eigh(gram)
+    keep = eigval > _RANK_RTOL * float(eigval[-1].clamp(min=1e-300))
+    return eigvec[:, keep]
+
+
+def _moment_test(fit: IVFitDesign, dz: int, members: torch.Tensor) -> tuple[float, int, float]:
     """Over-identification test of ``E[z R] = 0`` with a block covariance.
 
-    The fitted residual is ``R = R0 - phi(s) (B_hat - B)``, so the moment ``z' R / n`` has
-    influence ``h_t = (z_t - Gamma x_hat_t) R_t`` with ``Gamma = (Z'X)(X_hat'X_hat)^{-1}``
-    (``X``: regressor basis, ``X_hat``: its first-stage fit). ``W = n h_bar' Omega^+ h_bar``
-    with ``Omega`` the block covariance of ``h``; ``W (B - r) / (r (B - 1))`` is compared with
-    ``F(r, B - r)`` (``B`` blocks, ``r`` the rank of ``Omega``). Returns ``(W, r, p)``.
+    The fitted residual is ``R = R0 - phi(s) (B_hat - B)``, so the moment ``z' R / n`` (``z``
+    standardised) has influence ``h_t = (z_t - Gamma x_hat_t) R_t'`` with
+    ``Gamma = (Z'X)(X_hat'X_hat)^{-1}`` (``X``: regressor basis, ``X_hat = W Pi`` its first-stage
+    fit), i.e. ``score_t = W_t (E - Pi Gamma')`` with ``E`` selecting the raw-instrument columns
+    of ``W``. Degenerate directions (exact linear constraints of the fit, a residual of lower
+    rank) are dropped. ``W = n h_bar' Omega^+ h_bar`` with ``Omega`` the block covariance of
+    ``h``; ``W (B - r) / (r (B - 1))`` is compared with ``F(r, B - r)`` (``B`` blocks, ``r``
+    the rank of ``Omega``). Returns ``(W, r, p)``, or ``(nan, 0, nan)`` with too few blocks.
     """
-    n = x.shape[0]
-    zc = z - z.mean(0)
-    zc = zc / zc.std(0, correction=0).clamp(min=1e-300)
-    rstd = residual.std(0, correction=0)
-    keep = rstd > 1e-12 * rstd.max().clamp(min=1e-300)
-    r = residual[:, keep] / rstd[keep]
-    X = model.regressors(x)
-    X_hat = model.instruments(z) @ model.first_stage_
-    gamma_t = _ridge_solve(X_hat.T @ X_hat, X.T @ zc, 1e-10)  # Gamma' [p, dz]
-    score = zc - X_hat @ gamma_t
-    h = (score[:, :, None] * r[:, None, :]).reshape(n, -1)
-    h_bar = h.mean(0)
-    nb = int(block.max()) + 1
-    sums = torch.zeros(nb, h.shape[1], dtype=h.dtype).index_add_(0, block, h)
-    sizes = torch.bincount(block, minlength=nb).to(h.dtype)
-    sums -= sizes[:, None] * h_bar[None, :]
-    omega = sums.T @ sums / n
-    eigval, eigvec = torch.linalg.eigh(omega)
-    good = eigval > _RANK_RTOL * eigval[-1].clamp(min=1e-300)
+    W, residual = fit.instruments, fit.residual
+    n, q = W.shape
+    gamma_t = _ridge_solve(fit.fitted_gram, fit.instrument_regressor_moments[:dz].T, 1e-10)  # [p, dz]
+    select = torch.zeros(q, dz, dtype=W.dtype)
+    select[:dz] = torch.eye(dz, dtype=W.dtype)
+    loading = select - fit.first_stage @ gamma_t  # score = W @ loading, [n, dz]
+    # reduce both factors to their non-degenerate directions (cheap Gram matrices first)
+    loading = loading @ _principal_basis(loading.T @ (W.T @ W) @ loading / n)
+    r_basis = _principal_basis(residual.T @ residual / n)
+    score, r = W @ loading, residual @ r_basis
+    if score.shape[1] == 0 or r.shape[1] == 0:
+        return math.nan, 0, math.nan
+    h_bar = (score.T @ r).reshape(-1) / n
+    nb, width = members.shape
+    sums = _block_outer_sums(score, r, members) - width * h_bar[None, :]
+    eigval, eigvec = torch.linalg.eigh(sums.T @ sums / (nb * width))
+    good = eigval > _RANK_RTOL * float(eigval[-1].clamp(min=1e-300))
     rank = int(good.sum())
     if rank == 0 or nb - rank < 5:
         return math.nan, 0, math.nan
@@ -439,16 +449,17 @@ def find_valid_iv(
                 f"Lag {k} has {n} usable pairs (pairs never cross an episode end or padding and need "
                 f"t >= {k + history}); at least {min_pairs} are needed. Lower max_lag or collect more/longer trajectories."
             )
-        block = _blocks(table, rows, k + history, block_length)
-        num_blocks = int(block.max()) + 1
+        members = _block_members(table, rows, k + history, block_length)
+        num_blocks = int(members.shape[0])
         if num_blocks < MIN_BLOCKS:
             raise ValueError(
                 f"Lag {k}: {n} pairs make only {num_blocks} blocks of {block_length}; the serial-dependence null "
                 f"needs >= {MIN_BLOCKS}. Pass a smaller block_length or use more trajectories."
             )
         x, y, z = table.observation[rows], table.action[rows], series[rows - k]
-        model = _make_regression(regression, seeds[2 + 2 * k - 2]).fit(x, y, z)
-        residual = model.residuals(x, y)
+        model = _make_regression(regression, seeds[2 + 2 * k - 2])
+        fit = model._fit_arrays(x, y, z)
+        residual = fit.residual
 
         hsic_stat = hsic_p = math.nan
         if need_hsic:
@@ -458,13 +469,13 @@ def find_valid_iv(
             )
             phi, psi = res_map(residual), psi_all[rows - k]
             if options["null"] == "block":
-                hsic_stat, hsic_p = _serial_hsic(phi, psi, block)
+                hsic_stat, hsic_p = _serial_hsic(phi, psi, members)
             else:
                 r = hsic_test_features(phi, psi, alpha=alpha)
                 hsic_stat, hsic_p = r.statistic, r.p_value
         moment_stat, moment_df, moment_p = math.nan, 0, math.nan
         if test in ("combined", "moment"):
-            moment_stat, moment_df, moment_p = _moment_test(model, x, z, residual, block)
+            moment_stat, moment_df, moment_p = _moment_test(fit, series.shape[1], members)
         ran = [p for p in (hsic_p, moment_p) if not math.isnan(p)]
         if not ran:
             raise ValueError(

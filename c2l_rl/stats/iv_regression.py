@@ -33,13 +33,14 @@ Examples:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from c2l_rl.stats.hsic import KernelFeatureMap
 
-__all__ = ["LinearIVRegression", "NonlinearIVRegression", "two_stage_least_squares"]
+__all__ = ["IVFitDesign", "LinearIVRegression", "NonlinearIVRegression", "two_stage_least_squares"]
 
 
 def _as_matrix(name: str, value) -> torch.Tensor:
@@ -79,6 +80,11 @@ def _ridge_solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.T
         return torch.linalg.pinv(reg, hermitian=True) @ rhs
 
 
+def _col_mean(x: torch.Tensor) -> torch.Tensor:
+    """Column means of a tall matrix as one matrix-vector product (much faster than ``mean(0)``)."""
+    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
+
+
 def two_stage_least_squares(
     regressors: torch.Tensor, targets: torch.Tensor, instruments: torch.Tensor, *, ridge: float = 1e-8
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -86,12 +92,41 @@ def two_stage_least_squares(
 
     First stage ``X_hat = W Pi`` with ``Pi = (W'W)^{-1} W'X``; second stage
     ``B = (X_hat'X_hat)^{-1} X_hat'Y`` (both with a relative ridge). The residual
-    ``Y - X B`` is orthogonal to ``X_hat`` (exactly when ``ridge = 0``).
+    ``Y - X B`` is orthogonal to ``X_hat`` (exactly when ``ridge = 0``). Everything is
+    computed from the cross-moments ``W'[W, X, Y]`` (one pass over the rows).
     """
-    first_stage = _ridge_solve(instruments.T @ instruments, instruments.T @ regressors, ridge)
-    fitted = instruments @ first_stage
-    coef = _ridge_solve(fitted.T @ fitted, fitted.T @ targets, ridge)
-    return coef, first_stage
+    return _two_stage_from_moments(instruments, regressors, targets, ridge)[:2]
+
+
+def _two_stage_from_moments(W: torch.Tensor, X: torch.Tensor, Y: torch.Tensor, ridge: float):
+    """``(coef, Pi, X_hat'X_hat, W'X)`` of 2SLS from one product ``W'[W, X, Y]``."""
+    q, p = W.shape[1], X.shape[1]
+    moments = W.T @ torch.cat([W, X, Y], dim=1)
+    ww, wx, wy = moments[:, :q], moments[:, q : q + p], moments[:, q + p :]
+    first_stage = _ridge_solve(ww, wx, ridge)
+    xhat_gram = first_stage.T @ ww @ first_stage
+    coef = _ridge_solve(xhat_gram, first_stage.T @ wy, ridge)
+    return coef, first_stage, xhat_gram, wx
+
+
+@dataclass
+class IVFitDesign:
+    """What a fitted 2SLS leaves behind for tests of its residual (used by Stage I).
+
+    Attributes:
+        residual: ``[n, dy]`` residual ``y - l(x)`` on the training rows (mean zero).
+        instruments: ``[n, q]`` the centred, standardised instrument basis ``W``; its first
+            ``dz`` columns are the standardised raw instrument.
+        first_stage: ``[q, p]`` ``Pi`` (``X_hat = W Pi``).
+        fitted_gram: ``[p, p]`` ``X_hat' X_hat``.
+        instrument_regressor_moments: ``[q, p]`` ``W' X``.
+    """
+
+    residual: torch.Tensor
+    instruments: torch.Tensor
+    first_stage: torch.Tensor
+    fitted_gram: torch.Tensor
+    instrument_regressor_moments: torch.Tensor
 
 
 class _IVRegressionBase:
@@ -129,6 +164,11 @@ class _IVRegressionBase:
                 columns than regressors (under-identified).
         """
         x, y, z = _check_fit_inputs(x, y, z)
+        self._fit_arrays(x, y, z)
+        return self
+
+    def _fit_arrays(self, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> IVFitDesign:
+        """Fit on validated float64 matrices; returns the training design (see :class:`IVFitDesign`)."""
         self._fit_bases(x, z)
         X, W = self._x_basis(x), self._z_basis(z)
         n, p, q = X.shape[0], X.shape[1], W.shape[1]
@@ -140,12 +180,13 @@ class _IVRegressionBase:
             )
         if n <= q + 1:
             raise ValueError(f"IV regression needs more rows than instrument columns + 1; got n={n}, {q} columns.")
-        self._y_mean = y.mean(0)
-        self.coef_, self.first_stage_ = two_stage_least_squares(X, y - self._y_mean, W, ridge=self.ridge)
+        self._y_mean = _col_mean(y)
+        yc = y - self._y_mean
+        self.coef_, self.first_stage_, fitted_gram, wx = _two_stage_from_moments(W, X, yc, self.ridge)
         self.n_features_in_ = x.shape[1]
         self.n_instruments_in_ = z.shape[1]
         self.n_targets_ = y.shape[1]
-        return self
+        return IVFitDesign(yc - X @ self.coef_, W, self.first_stage_, fitted_gram, wx)
 
     def _check_fitted(self):
         if self.coef_ is None:
@@ -191,7 +232,7 @@ class LinearIVRegression(_IVRegressionBase):
     Attributes (after ``fit``):
         coef_: ``[dx, dy]`` slope ``B`` (float64).
         intercept_: ``[dy]`` intercept ``c``.
-        first_stage_: ``[dz, dx]`` first-stage coefficients.
+        first_stage_: ``[dz, dx]`` first-stage coefficients (on the standardised instrument).
 
     Examples:
         >>> import torch
@@ -209,13 +250,16 @@ class LinearIVRegression(_IVRegressionBase):
         super().__init__(ridge=ridge)
 
     def _fit_bases(self, x, z):
-        self._x_mean, self._z_mean = x.mean(0), z.mean(0)
+        self._x_mean, self._z_mean = _col_mean(x), _col_mean(z)
+        zc = z - self._z_mean
+        scale = _col_mean(zc * zc).sqrt()
+        self._z_scale = torch.where(scale > 1e-12, scale, torch.ones_like(scale))
 
     def _x_basis(self, x):
         return x - self._x_mean
 
     def _z_basis(self, z):
-        return z - self._z_mean
+        return (z - self._z_mean) / self._z_scale
 
     @property
     def intercept_(self) -> torch.Tensor:
@@ -294,7 +338,8 @@ class NonlinearIVRegression(_IVRegressionBase):
 
     @staticmethod
     def _standardiser(basis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, std = basis.mean(0), basis.std(0, correction=0)
+        mean = _col_mean(basis)
+        std = _col_mean((basis - mean) ** 2).sqrt()
         return mean, torch.where(std > 1e-12, std, torch.ones_like(std))
 
     def _x_basis(self, x):

@@ -37,7 +37,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["EpisodeTable", "episode_table", "DEFAULT_KEYS"]
+__all__ = ["DEFAULT_KEYS", "EpisodeTable", "Segmentation", "episode_table", "flat_values", "segment_episodes"]
 
 #: Keys read from a demonstration TensorDict (override any of them with ``keys=``).
 DEFAULT_KEYS: dict[str, NestedKey] = {
@@ -115,6 +115,97 @@ def _matrix(name: str, key: NestedKey, value: torch.Tensor, batch_dims: int) -> 
     return value.reshape(-1, value.shape[-1])
 
 
+
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Where the real steps of a flattened dataset are, episode after episode.
+
+    Attributes:
+        order: ``[M]`` positions (in the flattened input, ``i * T + t`` for ``[N, T]``) of the
+            real steps, episode-major and in time order.
+        episode: ``[M]`` episode index of each listed step.
+        step: ``[M]`` position ``t`` of each listed step within its episode.
+        episode_lengths: ``[E]`` steps per episode.
+        total: number of entries of the flattened input (real and padded).
+    """
+
+    order: torch.Tensor
+    episode: torch.Tensor
+    step: torch.Tensor
+    episode_lengths: torch.Tensor
+    total: int
+
+
+def _resolve_keys(keys: dict[str, NestedKey] | None) -> dict[str, NestedKey]:
+    k = dict(DEFAULT_KEYS)
+    if keys:
+        unknown = set(keys) - set(DEFAULT_KEYS)
+        if unknown:
+            raise ValueError(f"Unknown entries in keys: {sorted(unknown)}; valid names are {sorted(DEFAULT_KEYS)}.")
+        k.update(keys)
+    return k
+
+
+def segment_episodes(data: TensorDictBase, *, keys: dict[str, NestedKey] | None = None) -> Segmentation:
+    """Finds the episodes of ``[N, T]`` or flat ``[M]`` data (see the module docstring).
+
+    A new episode starts at the start of each ``[N, T]`` row (or at each new
+    ``("collector", "traj_ids")`` value of flat data), after a ``("next", "done")`` step and
+    after padding; padded steps (``("collector", "mask")`` False) are left out.
+
+    Raises:
+        ValueError: for a batch size that is neither ``[N, T]`` nor ``[M]``, flat data without
+            trajectory ids, mis-shaped masks, or data without a real step.
+    """
+    if not isinstance(data, TensorDictBase):
+        raise ValueError(f"data must be a TensorDict of demonstrations; got {type(data).__name__}.")
+    k = _resolve_keys(keys)
+    batch = data.batch_size
+    if len(batch) not in (1, 2):
+        raise ValueError(
+            f"data must be [N, T] demonstrations or flat [M] steps; got batch size {tuple(batch)}. "
+            "Reshape it (e.g. data.reshape(-1)) and keep ('collector', 'traj_ids')."
+        )
+    total = batch.numel()
+    done = _get(data, k["done"], "done", False)
+    done = torch.zeros(total, dtype=torch.bool) if done is None else done.reshape(*batch, -1).any(-1).reshape(-1)
+    mask = _get(data, k["mask"], "mask", False)
+    if mask is not None and mask.numel() != total:
+        raise ValueError(f"mask {k['mask']!r} must have shape {tuple(batch)}; got shape {tuple(mask.shape)}.")
+    mask = torch.ones(total, dtype=torch.bool) if mask is None else mask.reshape(-1).to(torch.bool)
+    order = torch.arange(total)
+    if len(batch) == 2:
+        row_start = (order % batch[1]) == 0
+    else:
+        ids = _get(data, k["traj_ids"], "traj_ids", True)
+        if ids.numel() != total:
+            raise ValueError(f"traj_ids {k['traj_ids']!r} must have shape [{total}]; got shape {tuple(ids.shape)}.")
+        ids = ids.reshape(-1)
+        order = torch.sort(ids, stable=True).indices  # group trajectories, keep time order within each
+        done, mask, ids = done[order], mask[order], ids[order]
+        row_start = torch.ones(total, dtype=torch.bool)
+        row_start[1:] = ids[1:] != ids[:-1]
+    after_break = torch.zeros(total, dtype=torch.bool)
+    after_break[1:] = done[:-1] | ~mask[:-1]
+    start = (row_start | after_break)[mask]
+    order = order[mask]
+    if order.numel() == 0:
+        raise ValueError("The data holds no real step: every step is masked out as padding.")
+    episode = torch.cumsum(start.long(), 0) - 1
+    lengths = torch.bincount(episode)
+    first = torch.cumsum(lengths, 0) - lengths
+    step = torch.arange(order.numel()) - first[episode]
+    return Segmentation(order, episode, step, lengths, total)
+
+
+def flat_values(data: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+    """``data[key]`` as a ``[total, d]`` tensor (one row per entry of the flattened batch)."""
+    value = _get(data, key, what, True)
+    return _matrix(what, key, value, data.batch_dims)
+
+
 def episode_table(data: TensorDictBase, *, keys: dict[str, NestedKey] | None = None) -> EpisodeTable:
     """Splits a demonstration TensorDict into episodes of real steps.
 
@@ -135,54 +226,12 @@ def episode_table(data: TensorDictBase, *, keys: dict[str, NestedKey] | None = N
         ValueError: when the data is not ``[N, T]`` or ``[M]``, a required key is missing,
             shapes disagree, values are NaN/inf, or no real step is left.
     """
-    if not isinstance(data, TensorDictBase):
-        raise ValueError(f"data must be a TensorDict of demonstrations; got {type(data).__name__}.")
-    k = dict(DEFAULT_KEYS)
-    if keys:
-        unknown = set(keys) - set(DEFAULT_KEYS)
-        if unknown:
-            raise ValueError(f"Unknown entries in keys: {sorted(unknown)}; valid names are {sorted(DEFAULT_KEYS)}.")
-        k.update(keys)
-    batch = data.batch_size
-    if len(batch) not in (1, 2):
-        raise ValueError(
-            f"data must be [N, T] demonstrations or flat [M] steps; got batch size {tuple(batch)}. "
-            "Reshape it (e.g. data.reshape(-1)) and keep ('collector', 'traj_ids')."
-        )
-    nb = len(batch)
-    obs = _matrix("observation", k["observation"], _get(data, k["observation"], "observation", True), nb)
-    act = _matrix("action", k["action"], _get(data, k["action"], "action", True), nb)
+    k = _resolve_keys(keys)
+    seg = segment_episodes(data, keys=keys)
+    obs = flat_values(data, k["observation"], "observation")[seg.order]
+    act = flat_values(data, k["action"], "action")[seg.order]
     for name, value in (("observation", obs), ("action", act)):
         bad = ~torch.isfinite(value)
         if bool(bad.any()):
-            raise ValueError(f"{name} holds {int(bad.sum())} NaN/inf entries; clean the dataset first.")
-    total = obs.shape[0]
-    done = _get(data, k["done"], "done", False)
-    done = torch.zeros(total, dtype=torch.bool) if done is None else done.reshape(*batch, -1).any(-1).reshape(-1)
-    mask = _get(data, k["mask"], "mask", False)
-    mask = torch.ones(total, dtype=torch.bool) if mask is None else mask.reshape(-1).to(torch.bool)
-    if mask.numel() != total:
-        raise ValueError(f"mask {k['mask']!r} must have shape {tuple(batch)}; got {mask.numel()} entries.")
-    source = torch.arange(total)
-    if nb == 2:
-        # a new episode starts at each row start, after a done step and after padding
-        row_start = (source % batch[1]) == 0
-    else:
-        ids = _get(data, k["traj_ids"], "traj_ids", True).reshape(-1)
-        if ids.numel() != total:
-            raise ValueError(f"traj_ids {k['traj_ids']!r} must have shape [{total}]; got {ids.numel()} entries.")
-        order = torch.sort(ids, stable=True).indices  # group trajectories, keep time order within each
-        obs, act, done, mask, source, ids = obs[order], act[order], done[order], mask[order], source[order], ids[order]
-        row_start = torch.ones(total, dtype=torch.bool)
-        row_start[1:] = ids[1:] != ids[:-1]
-    after_break = torch.zeros(total, dtype=torch.bool)
-    after_break[1:] = done[:-1] | ~mask[:-1]
-    start = (row_start | after_break)[mask]
-    obs, act, source = obs[mask], act[mask], source[mask]
-    if obs.shape[0] == 0:
-        raise ValueError("The data holds no real step: every step is masked out as padding.")
-    episode = torch.cumsum(start.long(), 0) - 1
-    lengths = torch.bincount(episode)
-    first = torch.cumsum(lengths, 0) - lengths
-    step = torch.arange(obs.shape[0]) - first[episode]
-    return EpisodeTable(obs, act, episode, step, source, lengths)
+            raise ValueError(f"{name} holds {int(bad.sum())} NaN/inf entries on real steps; clean the dataset first.")
+    return EpisodeTable(obs, act, seg.episode, seg.step, seg.order, seg.episode_lengths)

@@ -25,32 +25,31 @@ How it works (TorchRL passes a *clone* of the root tensordict through the
 inverse transforms, so an inverse transform alone cannot change the
 ``"action"`` a collector stores):
 
-* **pre-drawn noise as env state.** At reset and after every step the transform
-  draws the next confounder and writes the history and the noise of the
-  *upcoming* action into the observation (``confounder_history`` and
-  ``confounding_noise`` are also declared in the state spec, like
-  :class:`~torchrl.envs.StepCounter`'s count). So at time ``t`` the root
-  already holds ``u_t`` and the noise of ``a_t``; the history survives partial
-  resets (only the reset rows get a fresh one), batched envs and replay
-  buffers. A fresh history holds ``d`` i.i.d. draws: ``u_0`` and the
-  pre-episode ``u_{-1}, ..., u_{-(d-1)}``, so the noise is stationary from
-  ``t = 0``.
-* **the step sends** ``clip(pi(s_t) + noise_t)`` to the wrapped env.
-* **the stored row is rewritten** with ``expert_action``, ``action`` (commanded)
-  and ``executed_action``. When the transform is the env's own transform
-  (``TransformedEnv(env, ConfoundingNoise(...), auto_unwrap=False)``; the
-  ``auto_unwrap=False`` matters when ``env`` is itself a ``TransformedEnv``,
-  as :func:`c2l_rl.make_env` returns, since TorchRL otherwise merges the two
-  into one :class:`~torchrl.envs.Compose`), it overrides :meth:`inv` to write
-  them into the very tensordict handed to :meth:`~torchrl.envs.EnvBase.step`
-  (which ``step`` modifies in place anyway): ``env.step``, every
-  ``env.rollout`` mode and every collector record them. Inside a ``Compose``
-  it falls back on the post-step hook that
-  :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset` runs: collectors and
-  ``rollout(break_when_any_done=True)`` record them, a bare ``env.step`` and
-  the last step of ``rollout(break_when_any_done=False)`` do not (it warns
-  once). :func:`c2l_rl.data.demonstrations.make_confounded_env` builds the
-  direct placement.
+* **pre-drawn confounders as env state.** The confounder history is the
+  transform's env state: an observation declared in the state spec too (like
+  :class:`~torchrl.envs.StepCounter`'s count). At reset and after every step the
+  transform draws the next confounder, so at time ``t`` the root already holds
+  ``[u_t, ..., u_{t-d+1}]``; the history survives partial resets (only the reset
+  rows get a fresh one), batched envs and replay buffers. A fresh history holds
+  ``d`` i.i.d. draws, ``u_0`` and the pre-episode ``u_{-1}, ..., u_{-(d-1)}``, so
+  the noise is stationary from ``t = 0``.
+* **the step** draws ``e_t``, computes the noise from the history and sends
+  ``clip(pi(s_t) + noise_t)`` to the wrapped env.
+* **the stored row is rewritten** with ``expert_action``, ``action`` (commanded),
+  ``executed_action``, ``confounder`` and ``confounding_noise``. When the
+  transform is the env's own transform (``TransformedEnv(env,
+  ConfoundingNoise(...), auto_unwrap=False)``; ``auto_unwrap=False`` matters
+  when ``env`` is itself a ``TransformedEnv``, as :func:`c2l_rl.make_env`
+  returns, since TorchRL otherwise merges the two into one
+  :class:`~torchrl.envs.Compose`), it overrides :meth:`inv` to write them into
+  the very tensordict handed to :meth:`~torchrl.envs.EnvBase.step` (which
+  ``step`` modifies in place anyway): ``env.step``, every ``env.rollout`` mode and
+  every collector record them. Inside a ``Compose`` it falls back on the
+  post-step hook that :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset` runs:
+  collectors and ``rollout(break_when_any_done=True)`` record them, a bare
+  ``env.step`` and the last step of ``rollout(break_when_any_done=False)`` do not
+  (it warns once). :func:`c2l_rl.data.demonstrations.make_confounded_env` builds
+  the direct placement.
 
 Placement with batched envs: put the transform on the **outer** env,
 ``TransformedEnv(ParallelEnv(n, make_env_fn), ConfoundingNoise(...))`` (batched
@@ -211,10 +210,11 @@ class ConfoundingNoise(Transform):
         self.standardize = bool(standardize)
         self.shared = bool(shared)
         self.action_key = action_key
-        self._weights = torch.tensor(weights, dtype=torch.float32).view(-1, 1)
+        self._weights_t = torch.tensor(weights, dtype=torch.float32).view(1, -1)  # c as a row
         self._bounds: tuple | None | bool = False  # False: not looked up yet
         self._pending = None  # (tensordict, commanded action) between inv() and _step()
         self._recorded_commanded = None  # what inv() recorded, so the post-step hook does not redo it
+        self._step_records = None  # what _inv_call sent, for the post-step hook to record
         self.set_seed(seed)
 
     # ------------------------------------------------------------ config / seeding
@@ -273,16 +273,17 @@ class ConfoundingNoise(Transform):
         return self._draw(shape, self.distribution, self._dist_params, self.scale)
 
     def _noise_from_history(self, history: torch.Tensor, action_dim: int) -> torch.Tensor:
-        """``sum_j c_j u_{t-j}`` (broadcast to the action dims) plus fresh ``e_t``."""
-        if self._weights.device != history.device:
-            self._weights = self._weights.to(history.device)
-        noise = (history * self._weights).sum(-2)
-        noise = noise.expand(*noise.shape[:-1], action_dim)
+        """``sum_j c_j u_{t-j}`` (broadcast to the action dims) plus a fresh ``e_t``."""
+        if self._weights_t.device != history.device:
+            self._weights_t = self._weights_t.to(history.device)
+        noise = (self._weights_t @ history).squeeze(-2)  # [1, d] @ [..., d, m] -> [..., m]
+        if noise.shape[-1] != action_dim:
+            noise = noise.expand(*noise.shape[:-1], action_dim)
         if self.action_noise_scale > 0:
             e = self._draw(noise.shape, self.action_noise_distribution, self._action_noise_params,
                            self.action_noise_scale).to(noise.device)
             return noise + e
-        return noise.clone()
+        return noise.contiguous()
 
     # ---------------------------------------------------------------- env specs
     def _action_spec(self):
@@ -294,19 +295,15 @@ class ConfoundingNoise(Transform):
             )
         return spec
 
+    def _history_spec(self, batch, action_dim: int, device) -> Unbounded:
+        m = self._confounder_dim(action_dim)
+        return Unbounded(shape=(*batch, self.duration, m), dtype=torch.float32, device=device)
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._warn_if_composed()
-        action_spec = self._action_spec()
-        batch = observation_spec.shape
-        action_dim = action_spec.shape[-1]
-        m = self._confounder_dim(action_dim)
-        device = observation_spec.device
-        observation_spec[CONFOUNDER_KEY] = Unbounded(shape=(*batch, m), dtype=torch.float32, device=device)
-        observation_spec[CONFOUNDING_NOISE_KEY] = Unbounded(
-            shape=(*batch, action_dim), dtype=torch.float32, device=device
-        )
-        observation_spec[CONFOUNDER_HISTORY_KEY] = Unbounded(
-            shape=(*batch, self.duration, m), dtype=torch.float32, device=device
+        action_dim = self._action_spec().shape[-1]
+        observation_spec[CONFOUNDER_HISTORY_KEY] = self._history_spec(
+            observation_spec.shape, action_dim, observation_spec.device
         )
         return observation_spec
 
@@ -314,33 +311,28 @@ class ConfoundingNoise(Transform):
         input_spec = input_spec.clone()
         if input_spec["full_state_spec"] is None:
             input_spec["full_state_spec"] = Composite(shape=input_spec.shape, device=input_spec.device)
-        action_spec = input_spec["full_action_spec"][self.action_key]
-        batch = input_spec.shape
-        action_dim = action_spec.shape[-1]
-        m = self._confounder_dim(action_dim)
-        state = input_spec["full_state_spec"]
-        state[CONFOUNDER_HISTORY_KEY] = Unbounded(
-            shape=(*batch, self.duration, m), dtype=torch.float32, device=input_spec.device
-        )
-        state[CONFOUNDING_NOISE_KEY] = Unbounded(
-            shape=(*batch, action_dim), dtype=torch.float32, device=input_spec.device
+        action_dim = input_spec["full_action_spec"][self.action_key].shape[-1]
+        input_spec["full_state_spec"][CONFOUNDER_HISTORY_KEY] = self._history_spec(
+            input_spec.shape, action_dim, input_spec.device
         )
         return input_spec
 
     def transform_fake_tensordict(self, fake_tensordict: TensorDictBase) -> TensorDictBase:
-        # The recorded actions live at the root only (they are not observations).
+        # The per-step records live at the root only (they are not observations).
         action = fake_tensordict.get(self.action_key)
-        fake_tensordict.set(EXPERT_ACTION_KEY, torch.zeros_like(action))
-        fake_tensordict.set(EXECUTED_ACTION_KEY, torch.zeros_like(action))
+        history = fake_tensordict.get(CONFOUNDER_HISTORY_KEY)
+        for key in (EXPERT_ACTION_KEY, EXECUTED_ACTION_KEY, CONFOUNDING_NOISE_KEY):
+            fake_tensordict.set(key, torch.zeros_like(action))
+        fake_tensordict.set(CONFOUNDER_KEY, torch.zeros_like(history[..., 0, :]))
         return fake_tensordict
 
     def _check_batched_worker_compat(self) -> None:
         raise RuntimeError(
             "ConfoundingNoise cannot live inside a SerialEnv/ParallelEnv worker: it rewrites the stored "
-            "'action' (commanded), 'expert_action' and 'executed_action' of each step, and a batched env "
-            "only returns the worker's ('next', ...) entries to the parent. Put it on the OUTER env instead, "
-            "e.g. TransformedEnv(ParallelEnv(n, make_env_fn), ConfoundingNoise(...)) (the confounder history "
-            "is batched and partial resets are handled there)."
+            "'action' (commanded), 'expert_action', 'executed_action', 'confounder' and 'confounding_noise' "
+            "of each step, and a batched env only returns the worker's ('next', ...) entries to the parent. "
+            "Put it on the OUTER env instead, e.g. TransformedEnv(ParallelEnv(n, make_env_fn), "
+            "ConfoundingNoise(...)) (the confounder history is batched and partial resets are handled there)."
         )
 
     # ------------------------------------------------------------------ helpers
@@ -360,17 +352,17 @@ class ConfoundingNoise(Transform):
     def _warn_if_composed(self) -> None:
         if self._is_direct() or self._env() is None or self.__dict__.get("_warned_composed"):
             return
-        self._warned_composed = True
+        self.__dict__["_warned_composed"] = True
         warnings.warn(
             "ConfoundingNoise sits inside a Compose (e.g. after env.append_transform or a nested "
-            "TransformedEnv that was auto-unwrapped): it then records 'action'/'expert_action'/"
-            "'executed_action' only through step_and_maybe_reset (collectors, rollout with "
-            "break_when_any_done=True), not in a bare env.step() nor in the last step of "
-            "rollout(break_when_any_done=False). Make it the env's own transform to record them "
+            "TransformedEnv that was auto-unwrapped): it then records 'action', 'expert_action', "
+            "'executed_action', 'confounder' and 'confounding_noise' only through step_and_maybe_reset "
+            "(collectors, rollout with break_when_any_done=True), not in a bare env.step() nor in the last "
+            "step of rollout(break_when_any_done=False). Make it the env's own transform to record them "
             "everywhere: TransformedEnv(env, ConfoundingNoise(...), auto_unwrap=False), or use "
             "c2l_rl.data.demonstrations.make_confounded_env.",
             UserWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
 
     def _clip(self, commanded: torch.Tensor) -> torch.Tensor:
@@ -381,33 +373,40 @@ class ConfoundingNoise(Transform):
             else:
                 self._bounds = None
         if self._bounds is None:
-            return commanded.clone()
+            return commanded  # unbounded: executed is commanded (the same tensor)
         low, high = self._bounds
         return torch.clamp(commanded, low, high)
 
-    def _noise_for_step(self, tensordict: TensorDictBase) -> torch.Tensor:
-        noise = tensordict.get(CONFOUNDING_NOISE_KEY, None)
-        if noise is None:
+    def _history(self, tensordict: TensorDictBase) -> torch.Tensor:
+        history = tensordict.get(CONFOUNDER_HISTORY_KEY, None)
+        if history is None:
             raise RuntimeError(
-                f"ConfoundingNoise: no {CONFOUNDING_NOISE_KEY!r} in the tensordict passed to step(). "
-                "Reset the env first (env.reset()) and step from the tensordict it returns (or the "
-                "one step_mdp / step_and_maybe_reset returns)."
+                f"ConfoundingNoise: no {CONFOUNDER_HISTORY_KEY!r} in the tensordict passed to step(). "
+                "Reset the env first (env.reset()) and step from the tensordict it returns (or the one "
+                "step_mdp / step_and_maybe_reset returns)."
             )
-        return noise
+        return history
 
-    def _record(self, root: TensorDictBase) -> torch.Tensor:
-        """Writes expert / commanded / executed actions into ``root``; returns the commanded action."""
-        policy_action = root.get(self.action_key)
-        commanded = policy_action + self._noise_for_step(root)
+    def _compute(self, tensordict: TensorDictBase) -> tuple:
+        """The step's records ``(policy, commanded, executed, noise, confounder)`` (draws ``e_t``)."""
+        history = self._history(tensordict)
+        policy_action = tensordict.get(self.action_key)
+        noise = self._noise_from_history(history, policy_action.shape[-1])
+        commanded = policy_action + noise
+        return policy_action, commanded, self._clip(commanded), noise, history[..., 0, :]
+
+    def _write(self, root: TensorDictBase, records: tuple) -> None:
+        policy_action, commanded, executed, noise, confounder = records
         root.set(EXPERT_ACTION_KEY, policy_action)
-        root.set(EXECUTED_ACTION_KEY, self._clip(commanded))
+        root.set(EXECUTED_ACTION_KEY, executed)
+        root.set(CONFOUNDER_KEY, confounder)
+        root.set(CONFOUNDING_NOISE_KEY, noise)
         root.set(self.action_key, commanded)
-        return commanded
 
     def _finish_pending(self) -> None:
         # inv() left the executed action under "action" for the wrapped env to read;
         # once the wrapped env has stepped, the row gets the commanded action back.
-        # (per-step state goes through __dict__: nn.Module.__setattr__ costs ~10 us a call)
+        # (Per-step state goes through __dict__: nn.Module.__setattr__ costs ~10 us a call.)
         state = self.__dict__
         pending = state["_pending"]
         if pending is not None:
@@ -425,84 +424,78 @@ class ConfoundingNoise(Transform):
         self._finish_pending()
         if self._env() is None:
             return tensordict
-        commanded = self._record(tensordict)
-        tensordict.set(self.action_key, tensordict.get(EXECUTED_ACTION_KEY))
-        self.__dict__["_pending"] = (tensordict, commanded)
+        records = self._compute(tensordict)
+        self._write(tensordict, records)
+        tensordict.set(self.action_key, records[2])
+        self.__dict__["_pending"] = (tensordict, records[1])
+        self.__dict__["_step_records"] = records  # for the hook, should inv() have got a copy
         return tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # Inside a Compose: ``tensordict`` is already a copy; send clip(action + noise).
+        # Inside a Compose: ``tensordict`` is already a copy; send the executed action and
+        # keep the records for the post-step hook, which writes them into the stored row.
         if self._env() is None:
             return tensordict
-        commanded = tensordict.get(self.action_key) + self._noise_for_step(tensordict)
-        tensordict.set(self.action_key, self._clip(commanded))
+        records = self._compute(tensordict)
+        tensordict.set(self.action_key, records[2])
+        self.__dict__["_step_records"] = records
         return tensordict
 
     def _post_step_mdp_hooks(self, tensordict: TensorDictBase, tensordict_: TensorDictBase):
         self._finish_pending()
-        recorded = self.__dict__["_recorded_commanded"]
-        self.__dict__["_recorded_commanded"] = None
-        if recorded is not None and tensordict.get(self.action_key, None) is recorded:
+        state = self.__dict__
+        recorded, records = state["_recorded_commanded"], state["_step_records"]
+        state["_recorded_commanded"] = state["_step_records"] = None
+        action = tensordict.get(self.action_key, None)
+        if recorded is not None and action is recorded:
             return tensordict, tensordict_  # inv() already recorded this very tensordict
-        self._record(tensordict)
+        if records is None or action is not records[0]:
+            raise RuntimeError(
+                "ConfoundingNoise could not match the stored row to the step: its 'action' is not the "
+                "action the transform received. Inside a Compose, ConfoundingNoise must be the last "
+                "transform (no other inverse transform may change the action before it), and the env "
+                "must be stepped through step_and_maybe_reset on the tensordict the policy wrote into."
+            )
+        self._write(tensordict, records)
         return tensordict, tensordict_
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
         action_dim = self.parent.full_action_spec[self.action_key].shape[-1]
-        m = self._confounder_dim(action_dim)
+        shape = (self.duration, self._confounder_dim(action_dim))
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        history = tensordict.get(CONFOUNDER_HISTORY_KEY, None) if tensordict is not None else None
-        noise = tensordict.get(CONFOUNDING_NOISE_KEY, None) if tensordict is not None else None
         mask = None
         if reset is not None and len(batch) > 0:
             mask = reset.reshape(*batch, -1).any(-1)
             if bool(mask.all()):
                 mask = None
         if mask is None:
-            history = self._draw_confounders((*batch, self.duration, m)).to(tensordict_reset.device)
-            noise = self._noise_from_history(history, action_dim)
+            history = self._draw_confounders((*batch, *shape)).to(tensordict_reset.device)
         else:
             # Partial reset: only the reset rows get a fresh history. The rows that go on
             # keep theirs; when the caller did not pass it (maybe_reset hands _reset only),
             # TorchRL restores them from the root tensordict after the reset.
-            device = tensordict_reset.device
-            if history is None or noise is None:
-                history = torch.zeros((*batch, self.duration, m), dtype=torch.float32, device=device)
-                noise = torch.zeros((*batch, action_dim), dtype=torch.float32, device=device)
+            previous = tensordict.get(CONFOUNDER_HISTORY_KEY, None)
+            if previous is None:
+                history = torch.zeros((*batch, *shape), dtype=torch.float32, device=tensordict_reset.device)
             else:
-                history, noise = history.clone(), noise.clone()
+                history = previous.clone()
             n = int(mask.sum())
             if n:
-                fresh = self._draw_confounders((n, self.duration, m)).to(history.device)
-                history[mask] = fresh
-                noise[mask] = self._noise_from_history(fresh, action_dim)
+                history[mask] = self._draw_confounders((n, *shape)).to(history.device)
         tensordict_reset.set(CONFOUNDER_HISTORY_KEY, history)
-        tensordict_reset.set(CONFOUNDER_KEY, history[..., 0, :].clone())
-        tensordict_reset.set(CONFOUNDING_NOISE_KEY, noise)
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         self._finish_pending()
-        history = tensordict.get(CONFOUNDER_HISTORY_KEY, None)
-        if history is None:
-            raise RuntimeError(
-                f"ConfoundingNoise: no {CONFOUNDER_HISTORY_KEY!r} in the tensordict passed to step(); "
-                "reset the env first."
-            )
+        history = self._history(tensordict)
         u = self._draw_confounders(history.shape[:-2] + history.shape[-1:]).to(history.device)
         new_history = torch.cat([u.unsqueeze(-2), history[..., :-1, :]], dim=-2)
-        noise = self._noise_from_history(new_history, tensordict.get(CONFOUNDING_NOISE_KEY).shape[-1])
         stepped = tensordict.get("_step", None)
         if stepped is not None and not bool(stepped.all()):
-            # rows that did not step keep their pending noise
-            keep = ~stepped.reshape(history.shape[:-2])
+            keep = ~stepped.reshape(history.shape[:-2])  # rows that did not step keep their history
             new_history[keep] = history[keep]
-            noise[keep] = tensordict.get(CONFOUNDING_NOISE_KEY)[keep]
-            u = new_history[..., 0, :].clone()
         next_tensordict.set(CONFOUNDER_HISTORY_KEY, new_history)
-        next_tensordict.set(CONFOUNDER_KEY, u)
-        next_tensordict.set(CONFOUNDING_NOISE_KEY, noise)
         return next_tensordict
 
     # ---------------------------------------------------------------- offline

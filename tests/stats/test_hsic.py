@@ -177,6 +177,25 @@ def test_constant_input_never_rejects():
         assert result.p_value == pytest.approx(1.0) and not result.reject
 
 
+def test_discrete_data_gets_a_positive_width_and_is_tested():
+    # 90% zeros: most pairwise distances are 0, so the width falls back to the positive pairs' median.
+    rng = np.random.default_rng(13)
+    x = (rng.uniform(size=1500) < 0.1).astype(float)
+    y = x + rng.standard_normal(1500)
+    for method in ("gamma", "nystrom"):
+        result = hsic_test(x, y, method=method, seed=0)
+        assert result.bandwidth_x > 0 and result.reject
+    assert not hsic_test(x, rng.standard_normal(1500), method="nystrom", seed=0).reject
+
+
+def test_permutation_p_value_is_a_valid_fraction():
+    rng = np.random.default_rng(14)
+    x, y = _nonlinear_pair(rng, 200, strength=3.0)
+    result = hsic_test(x, y, method="permutation", num_permutations=99, seed=0)
+    assert result.p_value == pytest.approx(0.01) and result.num_permutations == 99  # (1 + 0) / (1 + 99)
+    assert result.null_mean > 0 and result.null_variance > 0 and result.statistic > result.null_mean
+
+
 def test_standardisation_makes_tests_scale_invariant():
     rng = np.random.default_rng(7)
     x, y = _nonlinear_pair(rng, 500, strength=0.4)
@@ -191,13 +210,13 @@ def test_standardisation_makes_tests_scale_invariant():
 # --------------------------------------------------------------------------------------------------
 
 
-def _rejection_rate(method: str, n: int, reps: int, alpha: float, seed: int, **kwargs) -> float:
+def _null_p_values(method: str, n: int, reps: int, seed: int, **kwargs) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    rejections = 0
+    p_values = []
     for rep in range(reps):
         x, y = _independent_pair(rng, n)
-        rejections += hsic_test(x, y, method=method, alpha=alpha, seed=rep, **kwargs).reject
-    return rejections / reps
+        p_values.append(hsic_test(x, y, method=method, seed=rep, **kwargs).p_value)
+    return np.array(p_values)
 
 
 @pytest.mark.parametrize(
@@ -211,13 +230,15 @@ def _rejection_rate(method: str, n: int, reps: int, alpha: float, seed: int, **k
     ],
 )
 def test_level_at_alpha_005(method, n, reps, kwargs):
-    rate = _rejection_rate(method, n, reps, 0.05, seed=100, **kwargs)
+    p_values = _null_p_values(method, n, reps, seed=100, **kwargs)
+    rate = float((p_values <= 0.05).mean())
     assert 0.03 <= rate <= 0.07, f"{method}: rejection rate {rate:.3f} under independence at alpha=0.05"
+    assert stats.kstest(p_values, "uniform").pvalue > 0.01, f"{method}: null p-values are not uniform"
 
 
 def test_nystrom_level_at_small_alpha():
     # 2500 tests at alpha=0.01: expected 25 rejections, sd 5; the band is about +-2.5 sd.
-    rate = _rejection_rate("nystrom", 1000, 2500, 0.01, seed=200)
+    rate = float((_null_p_values("nystrom", 1000, 2500, seed=200) <= 0.01).mean())
     assert 0.0045 <= rate <= 0.0165, f"nystrom: rejection rate {rate:.4f} under independence at alpha=0.01"
 
 

@@ -100,7 +100,7 @@ def test_check_env_specs_single_env():
     env = confounded(make_env("Linear", seed=0), duration=3)
     check_env_specs(env, break_when_any_done="both")
     assert env.observation_spec["confounder_history"].shape == (3, 1)
-    assert set(env.state_spec.keys()) >= {"confounder_history", "confounding_noise"}
+    assert "confounder_history" in env.state_spec.keys()  # the transform's env state
 
 
 @pytest.mark.parametrize("break_when_any_done", [True, False])
@@ -221,11 +221,9 @@ def test_serial_outer_partial_resets():
     for _ in range(3):
         _, state = env.step_and_maybe_reset(expert()(state))
     before = state["confounder_history"].clone()
-    noise_before = state["confounding_noise"].clone()
     state["done"][0] = True
     after = env.maybe_reset(state)
     assert torch.equal(after["confounder_history"][1:], before[1:])
-    assert torch.equal(after["confounding_noise"][1:], noise_before[1:])
     assert not torch.equal(after["confounder_history"][0], before[0])
 
 
@@ -308,9 +306,10 @@ def test_noise_is_stationary_from_the_first_step():
     cn = ConfoundingNoise(3, distribution="laplace", scale=0.5, seed=11)
     env = TransformedEnv(LinearSystemEnv(noise_scale=0.0, seed=0, batch_size=[20000]), cn, auto_unwrap=False)
     first = env.reset()
-    second = env.step(first.set("action", torch.zeros(20000, 2)))["next"]
-    n0 = first["confounding_noise"][:, 0].double()
-    n1 = second["confounding_noise"][:, 0].double()
+    step0 = env.step(first.set("action", torch.zeros(20000, 2)))
+    step1 = env.step(step0["next"].clone().set("action", torch.zeros(20000, 2)))
+    n0 = step0["confounding_noise"][:, 0].double()
+    n1 = step1["confounding_noise"][:, 0].double()
     for value, expected in ((n0.var(), 3 * 0.25), ((n0 * n1).mean(), 2 * 0.25)):
         se = 0.75 * math.sqrt(2 / 20000) * 3  # generous: laplace has kurtosis 6
         assert abs(value.item() - expected) < 4 * se
@@ -330,7 +329,7 @@ def test_confounders_are_standardized(distribution):
     n, scale = 40_000, 2.0
     cn = ConfoundingNoise(1, distribution=distribution, scale=scale, seed=13)
     env = TransformedEnv(LinearSystemEnv(noise_scale=0.0, seed=0, batch_size=[n]), cn, auto_unwrap=False)
-    u = (env.reset()["confounder"].squeeze(-1).double() / scale).view(40, -1)  # 40 chunks
+    u = (env.reset()["confounder_history"][:, 0, 0].double() / scale).view(40, -1)  # 40 chunks
     mean, var = u.mean(1), u.var(1)
     skew = ((u - mean[:, None]) ** 3).mean(1) / var**1.5
 

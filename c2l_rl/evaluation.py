@@ -1,0 +1,228 @@
+"""``evaluate_policy``: how close a learned policy is to the clean expert, and what it earns.
+
+Two kinds of numbers, on seeded episodes (episode ``i`` is seeded with ``seed + i``, as in
+``recipes/evaluate_expert.py``):
+
+* **action error** against the clean expert ``pi_E`` on the states of expert rollouts, once
+  on clean rollouts and once on confounded ones (the demonstrations' state distribution):
+  ``mse`` is the mean over steps of ``|pi(s) - pi_E(s)|^2`` (summed over action dimensions);
+  ``trajectory_error`` is Swamy et al.'s number, the Frobenius norm ``|pi(S) - pi_E(S)|_F``
+  over each whole trajectory (not squared, not averaged over steps), mean over trajectories;
+* **return** ``J`` of the policy on the clean env, raw and normalised
+  ``(J - J_random) / (J_expert - J_random)`` (1 = expert, 0 = random actions), with
+  ``J_expert``/``J_random`` from the shipped expert record when it matches the evaluation
+  (same episode length, default env), measured on the same seeds otherwise.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+__all__ = ["PolicyEvaluation", "evaluate_policy"]
+
+
+@dataclass(frozen=True)
+class PolicyEvaluation:
+    """Result of :func:`evaluate_policy` (``as_dict()`` for logging, a readable ``repr``).
+
+    Attributes:
+        env_name, episodes, seed, max_steps: the evaluation setting.
+        mse_clean: mean over steps of ``|pi(s) - pi_E(s)|^2`` on clean expert rollouts.
+        mse_confounded: the same on confounded expert rollouts (``None`` without ``confounding``).
+        trajectory_error_clean: mean over trajectories of ``|pi(S) - pi_E(S)|_F`` (clean rollouts).
+        trajectory_error_confounded: the same on confounded rollouts (``None`` without ``confounding``).
+        J, J_std: mean and population std of the policy's undiscounted return.
+        J_expert, J_random: the normalisation references.
+        J_normalized: ``(J - J_random) / (J_expert - J_random)``.
+        reference: ``"expert record"`` or ``"measured"`` (where ``J_expert``/``J_random`` come from).
+    """
+
+    env_name: str
+    episodes: int
+    seed: int
+    max_steps: int
+    mse_clean: float
+    mse_confounded: float | None
+    trajectory_error_clean: float
+    trajectory_error_confounded: float | None
+    J: float
+    J_std: float
+    J_expert: float
+    J_random: float
+    J_normalized: float
+    reference: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict."""
+        return asdict(self)
+
+    def __repr__(self) -> str:
+        def fmt(x):
+            return "n/a" if x is None else f"{x:.4g}"
+
+        return (
+            f"PolicyEvaluation({self.env_name}, {self.episodes} episodes from seed {self.seed}, "
+            f"max {self.max_steps} steps)\n"
+            f"  action MSE vs expert      clean {fmt(self.mse_clean)}   confounded {fmt(self.mse_confounded)}\n"
+            f"  trajectory |pi - pi_E|_F  clean {fmt(self.trajectory_error_clean)}   "
+            f"confounded {fmt(self.trajectory_error_confounded)}\n"
+            f"  return J {self.J:.4g} ± {self.J_std:.3g}   normalised {self.J_normalized:.3f}   "
+            f"(J_expert {self.J_expert:.4g}, J_random {self.J_random:.4g}; {self.reference})"
+        )
+
+
+def evaluate_policy(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    env_name: str,
+    *,
+    expert: Callable[[TensorDictBase], TensorDictBase] | None,
+    episodes: int,
+    seed: int,
+    confounding: Mapping[str, Any] | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    max_steps: int | None = None,
+) -> PolicyEvaluation:
+    """Action error against the clean expert and normalised return of a policy.
+
+    Args:
+        policy: TensorDict actor (``"observation"`` → ``"action"``); run deterministically.
+        env_name: one of :data:`c2l_rl.ENV_NAMES`.
+
+    Keyword Args:
+        expert: the clean expert actor; ``None`` loads it (:func:`c2l_rl.load_expert`).
+        episodes: number of seeded episodes ``>= 1`` (for each of the rollouts).
+        seed: episode ``i`` is seeded with ``seed + i``.
+        confounding: :class:`~c2l_rl.ConfoundingNoise` keyword arguments (``duration``,
+            ``distribution``, ``scale``, ...) of the confounded expert rollouts; ``None`` skips them.
+        env_kwargs: passed to :func:`c2l_rl.make_env` (e.g. ``state_dim`` for ``Linear``).
+        max_steps: episode length limit (default: the env's own).
+
+    Returns:
+        a :class:`PolicyEvaluation`.
+
+    Raises:
+        ValueError: for ``episodes < 1``, a negative seed, an unknown env, or a policy that
+            does not write an action of the expert's shape.
+
+    Examples:
+        >>> from c2l_rl import evaluate_policy, load_expert
+        >>> expert = load_expert("Linear")
+        >>> result = evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=20,
+        ...                          confounding=dict(duration=3, scale=0.1))
+        >>> result.mse_clean, result.mse_confounded, result.J_normalized
+        (0.0, 0.0, 1.0)
+    """
+    from c2l_rl.envs.registry import env_info, make_env
+
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}.")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}.")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
+        raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}.")
+    if not callable(policy):
+        raise ValueError(f"policy must be a TensorDict actor (callable), got {type(policy).__name__}.")
+    info = env_info(env_name)
+    max_steps = max_steps or info.max_steps
+    env_kwargs = dict(env_kwargs or {})
+    if expert is None:
+        from c2l_rl.experts import load_expert
+
+        expert = load_expert(env_name, **(env_kwargs if env_name == "Linear" else {}))
+
+    clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
+    try:
+        expert_runs = _episodes(clean_env, expert, episodes, seed, max_steps)
+        policy_runs = _episodes(clean_env, policy, episodes, seed, max_steps)
+        mse_clean, traj_clean = _action_errors(policy, expert, expert_runs)
+        J_expert, J_random, reference = _references(env_name, env_kwargs, max_steps, clean_env, expert_runs,
+                                                    episodes, seed)
+    finally:
+        clean_env.close()
+    mse_conf = traj_conf = None
+    if confounding is not None:
+        from c2l_rl.data.demonstrations import make_confounded_env
+
+        conf_env = make_confounded_env(env_name, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs,
+                                       **dict(confounding))
+        try:
+            conf_runs = _episodes(conf_env, expert, episodes, seed, max_steps, confounding=conf_env.transform)
+        finally:
+            conf_env.close()
+        mse_conf, traj_conf = _action_errors(policy, expert, conf_runs)
+
+    returns = torch.tensor([float(run["next", "reward"].sum()) for run in policy_runs], dtype=torch.float64)
+    J = float(returns.mean())
+    J_std = float(returns.std(unbiased=False))
+    span = J_expert - J_random
+    J_normalized = (J - J_random) / span if span != 0 else math.nan
+    return PolicyEvaluation(
+        env_name=env_name, episodes=episodes, seed=seed, max_steps=max_steps,
+        mse_clean=mse_clean, mse_confounded=mse_conf,
+        trajectory_error_clean=traj_clean, trajectory_error_confounded=traj_conf,
+        J=J, J_std=J_std, J_expert=J_expert, J_random=J_random, J_normalized=J_normalized,
+        reference=reference,
+    )
+
+
+def _episodes(env: EnvBase, policy, episodes: int, seed: int, max_steps: int, *, confounding=None) -> list:
+    """One rollout per seed ``seed + i`` (``policy=None``: uniform random actions, seeded too)."""
+    runs = []
+    with torch.random.fork_rng(devices=[]):
+        for i in range(episodes):
+            env.set_seed(seed + i)
+            if confounding is not None:
+                confounding.set_seed(seed + i)
+            torch.manual_seed(seed + i)
+            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False))
+    return runs
+
+
+def _act(actor, observation: torch.Tensor) -> torch.Tensor:
+    td = TensorDict(observation=observation, batch_size=observation.shape[:-1])
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        return actor(td).get("action")
+
+
+def _action_errors(policy, expert, runs) -> tuple[float, float]:
+    sq_sum, steps, frobenius = 0.0, 0, []
+    for run in runs:
+        obs = run["observation"]
+        target = _act(expert, obs)
+        pred = _act(policy, obs)
+        if pred is None or pred.shape != target.shape:
+            raise ValueError(
+                f"The policy must write an 'action' of shape {tuple(target.shape)} (the expert's) "
+                f"for observations {tuple(obs.shape)}, got {None if pred is None else tuple(pred.shape)}."
+            )
+        sq = (pred.double() - target.double()).pow(2).sum()
+        sq_sum += float(sq)
+        steps += obs.shape[0]
+        frobenius.append(math.sqrt(float(sq)))
+    return sq_sum / steps, sum(frobenius) / len(frobenius)
+
+
+def _references(env_name, env_kwargs, max_steps, env, expert_runs, episodes, seed) -> tuple[float, float, str]:
+    """``J_expert``, ``J_random``: from the expert record when it applies, else measured."""
+    if not env_kwargs:
+        try:
+            from c2l_rl.experts import expert_record
+
+            record = expert_record(env_name)
+        except (ValueError, FileNotFoundError):
+            record = None
+        if record is not None and "J_expert" in record and "J_random" in record:
+            rec_steps = record["J_expert"].get("max_steps")
+            if rec_steps in (None, max_steps):
+                return float(record["J_expert"]["mean"]), float(record["J_random"]["mean"]), "expert record"
+    J_expert = sum(float(run["next", "reward"].sum()) for run in expert_runs) / len(expert_runs)
+    random_runs = _episodes(env, None, episodes, seed, max_steps)
+    J_random = sum(float(run["next", "reward"].sum()) for run in random_runs) / len(random_runs)
+    return J_expert, J_random, "measured"

@@ -1,0 +1,105 @@
+"""T1 — IV identification accuracy of Stage I (``find_valid_iv``), as a resumable Hydra multirun.
+
+One Hydra job is one cell ``(env, d, distribution, N, rep)``: it loads (or collects once, for
+every ``N`` of the sweep) the ``rep``-th confounded dataset, runs the AB criterion on its first
+``N`` trajectories and writes one JSON row with the chosen lag, whether it is *exact*
+(``lag == d - 1``, the nearest valid instrument) and *valid* (``lag >= d - 1``), and the p-values.
+
+Usage (from the repository root; ``nice`` because CPUs are shared)::
+
+    # one study of T1, locally, two jobs at a time (joblib launcher)
+    nice -n 5 python recipes/sweep_iv.py -m env=Linear study=trajectories profile=quick
+    # the whole of T1 for one env
+    for s in trajectories durations distributions tcn2; do
+        nice -n 5 python recipes/sweep_iv.py -m env=LunarLanderContinuous study=$s profile=full; done
+    # one cell, no multirun
+    python recipes/sweep_iv.py env=Linear num_trajectories=20 rep=3
+    # on SLURM (hydra-submitit-launcher installed): the same command, another launcher
+    python recipes/sweep_iv.py -m env=AntBullet study=durations profile=full hydra/launcher=submitit_slurm
+
+A re-run skips the cells whose row exists with the same settings; ``python recipes/plot_results.py``
+turns the rows into figures.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import hydra
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sweep_utils import (  # noqa: E402
+    absolute,
+    dataset_spec,
+    first_trajectories,
+    get_demonstrations,
+    register_config_groups,
+    run_cell,
+)
+
+log = logging.getLogger("sweep_iv")
+
+#: Config keys that are the cell's coordinates.
+CELL_KEYS = ("env", "duration", "distribution", "num_trajectories", "rep")
+#: Config keys that do not change a cell's numbers: the study that asked for it (studies share
+#: cells, e.g. d=3 normal N=50), and the shared env group's Stage II sections.
+IGNORED_KEYS = ("study", "actor", "discriminator", "train", "minimax", "resampling")
+
+register_config_groups("iv")
+
+
+def cell_name(cfg) -> str:
+    """The result file's stem: ``d3_normal_N20_rep4``."""
+    return f"d{cfg['duration']}_{cfg['distribution']}_N{cfg['num_trajectories']}_rep{cfg['rep']}"
+
+
+def identify(cfg: dict) -> dict:
+    """Runs Stage I on the cell's data and returns the measured entries of its row."""
+    from c2l_rl import find_valid_iv
+
+    d = int(cfg["duration"])
+    if d < 2:
+        raise ValueError(f"duration must be >= 2 for T1 (a valid lag k >= d - 1 >= 1 exists), got {d}.")
+    if cfg["max_lag"] < d - 1:
+        raise ValueError(f"max_lag={cfg['max_lag']} cannot reach the first valid lag d - 1 = {d - 1}; raise max_lag.")
+    seed = int(cfg["seed"]) + int(cfg["rep"])
+    spec = dataset_spec(cfg, duration=d, distribution=cfg["distribution"], scale=cfg["scale"], seed=seed)
+    data, path, collect_s = get_demonstrations(spec, absolute(cfg["data_root"]), progress=cfg["progress"])
+    subset = first_trajectories(data, int(cfg["num_trajectories"]))
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="find_valid_iv: every lag")  # recorded as lag=None
+        result = find_valid_iv(subset, max_lag=int(cfg["max_lag"]), alpha=cfg["alpha"], regression=cfg["regression"],
+                               instrument=cfg["instrument"], seed=seed)
+    stage1_s = time.perf_counter() - start
+    lag = result.lag
+    log.info("%s d=%d %s N=%d rep=%d: lag %s (nearest valid %d) in %.2f s", cfg["env"], d, cfg["distribution"],
+             cfg["num_trajectories"], cfg["rep"], lag, d - 1, stage1_s)
+    return {
+        "lag": lag,
+        "true_lag": d - 1,
+        "exact": lag == d - 1,
+        "valid": lag is not None and lag >= d - 1,
+        "p_values": result.p_values,
+        "alpha": result.alpha,
+        "num_pairs": result.num_pairs,
+        "num_steps": int(subset.get(("collector", "mask")).sum()),
+        "dataset_seed": seed,
+        "dataset": spec.key,
+        "collect_s": collect_s,
+        "stage1_s": stage1_s,
+    }
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="sweep_iv")
+def main(cfg) -> dict:
+    cell = {k: cfg[k] for k in CELL_KEYS}
+    return run_cell(cfg, sweep="iv", cell=cell, cell_keys=CELL_KEYS, ignore_keys=IGNORED_KEYS,
+                    name=cell_name(cfg), compute=identify)
+
+
+if __name__ == "__main__":
+    main()
