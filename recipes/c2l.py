@@ -75,12 +75,14 @@ def main(argv: list[str] | None = None) -> dict:
         result = evaluate_policy(actor, env_name, expert=expert, episodes=cfg["eval_episodes"],
                                  seed=cfg["eval_seed"], confounding=confounding, env_kwargs=env_kwargs,
                                  max_steps=cfg["eval_max_steps"])
-        row = {"method": method, "lag": search.lag if method in ("c2l", "c2l_star") else (1 if method != "bc" else None),
-               "train_s": log.seconds, **result.as_dict()}
+        metrics = result.as_dict()
+        row = {"method": method, "lag": None if method == "bc" else (1 if method in ("doubil", "residuil") else search.lag)}
+        row.update({key: metrics[key] for key in TABLE_METRICS if key in metrics})
+        row["train_s"] = log.seconds
         if expert_gain is not None:
             row["gain_error"] = linear_gain_error(actor, expert_gain)
         rows.append(row)
-        for key, value in row.items():
+        for key, value in {**metrics, **row}.items():
             if isinstance(value, float):
                 logger.log_scalar(f"eval/{method}/{key}", value)
 
@@ -88,6 +90,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(format_table(rows))
     print(f"\ntotal wall time {time.perf_counter() - start:.1f} s; logs in {logger.log_dir}")
     return {"lag": search.lag, "rows": rows}
+
+
+#: Evaluation columns of the comparison table (all of ``PolicyEvaluation.as_dict()`` goes to the logger).
+TABLE_METRICS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "J", "J_std", "J_normalized")
 
 
 def format_table(rows: list[dict]) -> str:

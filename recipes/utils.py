@@ -173,7 +173,7 @@ def train_loss(
         loss.backward()
         optimizer.step()
         if step % log_every == 0 or step == steps - 1:
-            values = {k: float(v) for k, v in out.items() if v.numel() == 1}
+            values = {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
             for key, value in values.items():
                 log.history.setdefault(key, []).append(value)
                 if logger is not None:

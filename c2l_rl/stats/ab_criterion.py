@@ -328,16 +328,16 @@ def _moment_test(fit: IVFitDesign, dz: int, members: torch.Tensor) -> tuple[floa
     ``h``; ``W (B - r) / (r (B - 1))`` is compared with ``F(r, B - r)`` (``B`` blocks, ``r``
     the rank of ``Omega``). Returns ``(W, r, p)``, or ``(nan, 0, nan)`` with too few blocks.
     """
-    W, residual = fit.instruments, fit.residual
-    n, q = W.shape
+    residual = fit.residual
+    n, q = residual.shape[0], fit.instrument_gram.shape[0]
     gamma_t = _ridge_solve(fit.fitted_gram, fit.instrument_regressor_moments[:dz].T, 1e-10)  # [p, dz]
-    select = torch.zeros(q, dz, dtype=W.dtype)
-    select[:dz] = torch.eye(dz, dtype=W.dtype)
+    select = torch.zeros(q, dz, dtype=gamma_t.dtype)
+    select[:dz] = torch.eye(dz, dtype=gamma_t.dtype)
     loading = select - fit.first_stage @ gamma_t  # score = W @ loading, [n, dz]
-    # reduce both factors to their non-degenerate directions (cheap Gram matrices first)
-    loading = loading @ _principal_basis(loading.T @ (W.T @ W) @ loading / n)
+    # reduce both factors to their non-degenerate directions (from small Gram matrices)
+    loading = loading @ _principal_basis(loading.T @ fit.instrument_gram @ loading / n)
     r_basis = _principal_basis(residual.T @ residual / n)
-    score, r = W @ loading, residual @ r_basis
+    score, r = fit.apply_instruments(loading), residual @ r_basis
     if score.shape[1] == 0 or r.shape[1] == 0:
         return math.nan, 0, math.nan
     h_bar = (score.T @ r).reshape(-1) / n

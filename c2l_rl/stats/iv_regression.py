@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -99,34 +100,40 @@ def two_stage_least_squares(
 
 
 def _two_stage_from_moments(W: torch.Tensor, X: torch.Tensor, Y: torch.Tensor, ridge: float):
-    """``(coef, Pi, X_hat'X_hat, W'X)`` of 2SLS from one product ``W'[W, X, Y]``."""
-    q, p = W.shape[1], X.shape[1]
-    moments = W.T @ torch.cat([W, X, Y], dim=1)
-    ww, wx, wy = moments[:, :q], moments[:, q : q + p], moments[:, q + p :]
+    """``(coef, Pi, W'W, X_hat'X_hat, W'X)`` of 2SLS on centred matrices, from ``W'[W, X, Y]``."""
+    return _solve_moments(W.T @ W, W.T @ X, W.T @ Y, ridge)
+
+
+def _solve_moments(ww: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, ridge: float):
     first_stage = _ridge_solve(ww, wx, ridge)
     xhat_gram = first_stage.T @ ww @ first_stage
     coef = _ridge_solve(xhat_gram, first_stage.T @ wy, ridge)
-    return coef, first_stage, xhat_gram, wx
+    return coef, first_stage, ww, xhat_gram, wx
 
 
 @dataclass
 class IVFitDesign:
     """What a fitted 2SLS leaves behind for tests of its residual (used by Stage I).
 
+    ``W`` is the centred, standardised instrument basis of the training rows; its first
+    ``dz`` columns are the standardised raw instrument.
+
     Attributes:
         residual: ``[n, dy]`` residual ``y - l(x)`` on the training rows (mean zero).
-        instruments: ``[n, q]`` the centred, standardised instrument basis ``W``; its first
-            ``dz`` columns are the standardised raw instrument.
         first_stage: ``[q, p]`` ``Pi`` (``X_hat = W Pi``).
+        instrument_gram: ``[q, q]`` ``W'W``.
         fitted_gram: ``[p, p]`` ``X_hat' X_hat``.
-        instrument_regressor_moments: ``[q, p]`` ``W' X``.
+        instrument_regressor_moments: ``[q, p]`` ``W'X``.
+        apply_instruments: ``L [q, r] -> W L [n, r]`` (without materialising ``W`` when it is
+            a standardised copy of the data).
     """
 
     residual: torch.Tensor
-    instruments: torch.Tensor
     first_stage: torch.Tensor
+    instrument_gram: torch.Tensor
     fitted_gram: torch.Tensor
     instrument_regressor_moments: torch.Tensor
+    apply_instruments: Callable[[torch.Tensor], torch.Tensor]
 
 
 class _IVRegressionBase:
@@ -167,11 +174,8 @@ class _IVRegressionBase:
         self._fit_arrays(x, y, z)
         return self
 
-    def _fit_arrays(self, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> IVFitDesign:
-        """Fit on validated float64 matrices; returns the training design (see :class:`IVFitDesign`)."""
-        self._fit_bases(x, z)
-        X, W = self._x_basis(x), self._z_basis(z)
-        n, p, q = X.shape[0], X.shape[1], W.shape[1]
+    @staticmethod
+    def _check_identified(n: int, p: int, q: int) -> None:
         if q < p:
             raise ValueError(
                 f"Under-identified IV regression: the instruments give {q} columns for {p} regressors. "
@@ -180,13 +184,22 @@ class _IVRegressionBase:
             )
         if n <= q + 1:
             raise ValueError(f"IV regression needs more rows than instrument columns + 1; got n={n}, {q} columns.")
+
+    def _fit_arrays(self, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> IVFitDesign:
+        """Fit on validated float64 matrices; returns the training design (see :class:`IVFitDesign`)."""
+        self._fit_bases(x, z)
+        X, W = self._x_basis(x), self._z_basis(z)
+        self._check_identified(X.shape[0], X.shape[1], W.shape[1])
         self._y_mean = _col_mean(y)
         yc = y - self._y_mean
-        self.coef_, self.first_stage_, fitted_gram, wx = _two_stage_from_moments(W, X, yc, self.ridge)
+        self.coef_, self.first_stage_, ww, fitted_gram, wx = _two_stage_from_moments(W, X, yc, self.ridge)
+        self._set_dims(x, y, z)
+        return IVFitDesign(yc - X @ self.coef_, self.first_stage_, ww, fitted_gram, wx, lambda L: W @ L)
+
+    def _set_dims(self, x, y, z) -> None:
         self.n_features_in_ = x.shape[1]
         self.n_instruments_in_ = z.shape[1]
         self.n_targets_ = y.shape[1]
-        return IVFitDesign(yc - X @ self.coef_, W, self.first_stage_, fitted_gram, wx)
 
     def _check_fitted(self):
         if self.coef_ is None:
@@ -254,6 +267,30 @@ class LinearIVRegression(_IVRegressionBase):
         zc = z - self._z_mean
         scale = _col_mean(zc * zc).sqrt()
         self._z_scale = torch.where(scale > 1e-12, scale, torch.ones_like(scale))
+
+    def _fit_arrays(self, x, y, z) -> IVFitDesign:
+        # Same estimator as the generic path, from raw cross-moments: no centred or
+        # standardised copies of the (tall) data are made.
+        n = x.shape[0]
+        self._check_identified(n, x.shape[1], z.shape[1])
+        ones = x.new_ones(1, n)
+        mx, my, mz = (ones @ x)[0] / n, (ones @ y)[0] / n, (ones @ z)[0] / n
+        zz = z.T @ z - n * torch.outer(mz, mz)
+        scale = (torch.diagonal(zz) / n).clamp(min=0).sqrt()
+        scale = torch.where(scale > 1e-12 * (1 + mz.abs()), scale, torch.ones_like(scale))
+        ww = zz / torch.outer(scale, scale)
+        wx = (z.T @ x - n * torch.outer(mz, mx)) / scale[:, None]
+        wy = (z.T @ y - n * torch.outer(mz, my)) / scale[:, None]
+        self._x_mean, self._z_mean, self._z_scale, self._y_mean = mx, mz, scale, my
+        self.coef_, self.first_stage_, ww, fitted_gram, wx = _solve_moments(ww, wx, wy, self.ridge)
+        self._set_dims(x, y, z)
+        residual = y - x @ self.coef_ - (my - mx @ self.coef_)
+
+        def apply_instruments(L: torch.Tensor) -> torch.Tensor:
+            Ls = L / scale[:, None]
+            return z @ Ls - mz @ Ls
+
+        return IVFitDesign(residual, self.first_stage_, ww, fitted_gram, wx, apply_instruments)
 
     def _x_basis(self, x):
         return x - self._x_mean
