@@ -34,8 +34,7 @@ def load_config(name: str, argv: list[str] | None = None, *, description: str = 
     A key ``num_trajectories`` becomes the flag ``--num-trajectories``; lists take several
     values (``--methods bc c2l``); nested sections are overridden with ``--set section.key=value``.
     """
-    with open(CONFIG_DIR / f"{name}.yaml") as f:
-        cfg = yaml.safe_load(f)
+    cfg = read_config(name)
     parser = argparse.ArgumentParser(description=description or f"recipes/{name}.py")
     for key, value in cfg.items():
         if isinstance(value, dict):
@@ -69,6 +68,22 @@ def load_config(name: str, argv: list[str] | None = None, *, description: str = 
             parser.error(f"--set {item!r}: unknown key {leaf!r} (known: {sorted(node)})")
         node[leaf] = yaml.safe_load(raw)
     return cfg
+
+
+def read_config(name: str) -> dict:
+    """``config/<name>.yaml``; a top-level ``inherit: <base>`` starts from ``config/<base>.yaml``."""
+    with open(CONFIG_DIR / f"{name}.yaml") as f:
+        cfg = yaml.safe_load(f) or {}
+    base = cfg.pop("inherit", None)
+    if base is None:
+        return cfg
+    merged = read_config(base)
+    for key, value in cfg.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged
 
 
 def _parse_bool(text: str) -> bool:

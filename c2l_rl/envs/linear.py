@@ -79,6 +79,8 @@ class LinearSystemEnv(EnvBase):
         noise_distribution: distribution of ``e_s`` (see :data:`c2l_rl.noise.DISTRIBUTIONS`).
         noise_scale: standard deviation of ``e_s``. Defaults to 0.1.
         init_scale: standard deviation of the Gaussian initial state. Defaults to 1.0.
+        divergence_threshold: an episode terminates when ``|s|`` exceeds it (an unstable
+            learned policy would otherwise overflow the state). Defaults to 1e4.
         system_seed: seed of the default ``(A, B)``.
         seed: seed of the episode generator.
         batch_size: optional leading batch shape (vectorised copies of the system).
@@ -108,6 +110,7 @@ class LinearSystemEnv(EnvBase):
         noise_distribution: str = "normal",
         noise_scale: float = 0.1,
         init_scale: float = 1.0,
+        divergence_threshold: float = 1e4,
         system_seed: int = 0,
         seed: int | None = None,
         batch_size=(),
@@ -132,6 +135,9 @@ class LinearSystemEnv(EnvBase):
         self.noise_distribution = noise_distribution
         self.noise_scale = float(noise_scale)
         self.init_scale = float(init_scale)
+        if not divergence_threshold > 0:
+            raise ValueError(f"divergence_threshold must be > 0, got {divergence_threshold}.")
+        self.divergence_threshold = float(divergence_threshold)
         self._gain = lqr_gain(A, B, Q, R)
         self._make_specs()
         self._state = np.zeros((*self.batch_size, state_dim))
@@ -231,6 +237,7 @@ class LinearSystemEnv(EnvBase):
         noise = self._state_noise(self._episode_seed, self._step_index)
         self._state = s @ self.A.T + action @ self.B.T + noise
         self._step_index += 1
-        done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        diverged = np.linalg.norm(self._state, axis=-1) > self.divergence_threshold
+        done = torch.as_tensor(diverged, device=self.device).reshape(*self.batch_size, 1)
         reward = torch.as_tensor(-cost, dtype=torch.float32, device=self.device).reshape(*self.batch_size, 1)
         return self._output({"reward": reward, "done": done, "terminated": done.clone()})

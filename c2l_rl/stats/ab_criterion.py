@@ -36,10 +36,13 @@ What is tested (choices that decide calibration and power; measured in
   residual is exactly orthogonal to the fitted instrument directions; the moment test
   accounts for the estimation of ``l`` through its influence function.
 
-Default level: ``alpha = 0.01``. The procedure stops at the first lag it does not reject, so
-its exact-lag accuracy is at most ``1 - alpha`` (a false rejection at the valid lag moves
-the answer to a later, still valid, lag); ``0.01`` caps that loss at 1% while the invalid
-lags of the benchmark systems are rejected with p-values far below it.
+Default level: ``alpha = min(0.01, 10 / n)`` per lag, ``n`` the number of pairs (the C2L
+authors' ``10 / n``, capped). The procedure stops at the first lag it does not reject, so its
+exact-lag accuracy is at most ``1 - alpha`` (a false rejection at the valid lag moves the
+answer to a later, still valid, lag). A level shrinking with ``n`` makes that cap tend to 1,
+while the p-values of invalid lags fall exponentially fast in ``n`` (the statistic grows
+linearly in ``n`` under the alternative), so power is not lost: the selection is consistent.
+At ``n = 20,000`` pairs the level is ``5e-4``.
 
 Examples:
     >>> import torch
@@ -76,9 +79,9 @@ from c2l_rl.stats.iv_regression import (
 )
 from c2l_rl.stats.pairs import EpisodeTable, episode_table
 
-__all__ = ["DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "LagTest", "find_valid_iv"]
+__all__ = ["DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "LagTest", "default_alpha", "find_valid_iv"]
 
-#: Default level of each lag's test.
+#: Largest default level of a lag's test (the default is ``min(DEFAULT_ALPHA, 10 / n)``).
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
 INSTRUMENTS = ("state_action", "state")
@@ -199,6 +202,12 @@ class IVSearchResult:
 # ------------------------------------------------------------------------------------- helpers
 
 
+def default_alpha(num_pairs: int) -> float:
+    """The default level ``min(0.01, 10 / n)`` for ``n`` pairs (see the module docstring)."""
+    return min(DEFAULT_ALPHA, 10.0 / max(int(num_pairs), 1))
+
+
+
 def _check_int(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}.")
@@ -275,25 +284,37 @@ def _block_outer_sums(a: torch.Tensor, b: torch.Tensor, members: torch.Tensor) -
     return torch.bmm(a[members].transpose(1, 2), b[members]).reshape(members.shape[0], -1)
 
 
-def _serial_hsic(phi: torch.Tensor, psi: torch.Tensor, members: torch.Tensor) -> tuple[float, float]:
+def _serial_hsic(
+    phi: torch.Tensor, psi_all: torch.Tensor, psi_rows: torch.Tensor, members: torch.Tensor
+) -> tuple[float, float]:
     """HSIC statistic ``n ||Phi_c' Psi_c / n||^2`` and its p-value under a block (serial-dependence) null.
 
-    The summands ``phi_t psi_t'`` are summed over blocks of consecutive pairs; the block sums
-    ``Y_j`` are treated as independent, so ``sqrt(n) vec C`` is approximately normal with
-    covariance ``Omega = E[Y_j Y_j'] / b`` (``b`` pairs per block) and the statistic is
+    ``phi`` ``[n, p]`` are the residual features of the lag's pairs; their instrument features
+    are ``psi_all[psi_rows]`` (gathered block by block, never as a whole centred copy). The
+    summands ``phi_t psi_t'`` are summed over blocks of consecutive pairs (``members``); the
+    block sums ``Y_j`` are treated as independent, so ``sqrt(n) vec C`` is approximately normal
+    with covariance ``Omega = E[Y_j Y_j'] / b`` (``b`` pairs per block) and the statistic is
     ``sum eig(Omega) chi2_1``. Its cumulants ``2^(r-1) (r-1)! tr(Omega^r)`` are estimated
     without bias from distinct blocks (U-statistics of the block Gram matrix) and matched by
     ``a + b chi2_nu``.
     """
     n = phi.shape[0]
-    phi = phi - _col_mean(phi)
-    psi = psi - _col_mean(psi)
-    cross = (phi.T @ psi).double() / n
-    stat = n * float((cross * cross).sum())
+    phi = phi - _col_mean(phi)  # with centred phi, phi' psi = phi' psi_c: psi needs no centring
     nb, width = members.shape
-    sums = _block_outer_sums(phi, psi, members).double()
-    sums -= width * cross.reshape(1, -1)
-    gram = sums @ sums.T
+    in_block = torch.zeros(n, dtype=torch.bool)
+    in_block[members.reshape(-1)] = True
+    rest = torch.nonzero(~in_block).flatten()
+    phi_b = phi[members]  # [nb, width, p]
+    psi_b = psi_all[psi_rows[members]]  # [nb, width, q]
+    raw = torch.bmm(phi_b.transpose(1, 2), psi_b)  # [nb, p, q], sum_t phi_t psi_t'
+    psi_rest = psi_all[psi_rows[rest]]
+    psi_mean = (psi_b.sum((0, 1)) + psi_rest.sum(0)) / n
+    cross = (raw.sum(0) + phi[rest].T @ psi_rest).double() / n
+    stat = n * float((cross * cross).sum())
+    # centred block sums: sum_t phi_t (psi_t - mean)' - width * C
+    sums = raw - phi_b.sum(1)[:, :, None] * psi_mean[None, None, :]
+    sums = sums.reshape(nb, -1) - width * cross.reshape(1, -1).to(sums.dtype)
+    gram = (sums @ sums.T).double()
     diag = torch.diagonal(gram).clone()
     off = gram - torch.diag(diag)
     t1 = float(diag.sum()) / (nb * width)
@@ -379,7 +400,7 @@ def find_valid_iv(
 
     Keyword Args:
         max_lag: ``w``, the largest lag tested (``>= 1`` and below the longest episode).
-        alpha: level of each lag's test. ``None`` uses :data:`DEFAULT_ALPHA` (0.01; module docstring).
+        alpha: level of each lag's test. ``None``: ``min(0.01, 10 / n)`` with ``n`` the pairs at lag 1 (module docstring).
         regression: ``"linear"`` (2SLS), ``"nonlinear"`` (sieve 2SLS on random features, for
             nonlinear experts) or an unfitted :class:`~c2l_rl.stats.iv_regression.LinearIVRegression` /
             :class:`~c2l_rl.stats.iv_regression.NonlinearIVRegression` to copy per lag.
@@ -404,11 +425,10 @@ def find_valid_iv(
             or padding), or invalid options.
     """
     max_lag = _check_int("max_lag", max_lag, 1)
-    if alpha is None:
-        alpha = DEFAULT_ALPHA
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0.0 < float(alpha) < 1.0:
+    if alpha is not None and (
+        isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0.0 < float(alpha) < 1.0
+    ):
         raise ValueError(f"alpha must be a level in (0, 1), e.g. 0.01, or None for the default; got {alpha!r}.")
-    alpha = float(alpha)
     if instrument not in INSTRUMENTS:
         raise ValueError(f"instrument must be one of {INSTRUMENTS}; got {instrument!r}.")
     if test not in TESTS:
@@ -425,6 +445,7 @@ def find_valid_iv(
         )
     series, history = _instrument_series(table, instrument)
     n_max = int(table.lagged_rows(1, history=history).numel())
+    alpha = default_alpha(n_max) if alpha is None else float(alpha)
     if block_length is None:
         block_length = max(50, 5 * max_lag, math.ceil(n_max / MAX_BLOCKS))
     block_length = _check_int("block_length", block_length, 1)
@@ -467,11 +488,11 @@ def find_valid_iv(
                 residual, kind=options["method"], num_features=min(options["residual_features"], n),
                 bandwidth=options["bandwidth"], seed=seeds[2 + 2 * k - 1],
             )
-            phi, psi = res_map(residual), psi_all[rows - k]
+            phi = res_map(residual)
             if options["null"] == "block":
-                hsic_stat, hsic_p = _serial_hsic(phi, psi, members)
+                hsic_stat, hsic_p = _serial_hsic(phi, psi_all, rows - k, members)
             else:
-                r = hsic_test_features(phi, psi, alpha=alpha)
+                r = hsic_test_features(phi, psi_all[rows - k], alpha=alpha)
                 hsic_stat, hsic_p = r.statistic, r.p_value
         moment_stat, moment_df, moment_p = math.nan, 0, math.nan
         if test in ("combined", "moment"):

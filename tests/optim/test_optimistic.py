@@ -36,25 +36,25 @@ START = math.sqrt(2.0)
 
 
 def test_bilinear_game_optimistic_converges_where_simultaneous_methods_spiral_out():
-    lr, steps = 0.05, 3000
+    lr, steps = 0.1, 1000
     gda = _bilinear_distances(lambda g: torch.optim.SGD(g, lr=lr), steps)
     adam = _bilinear_distances(lambda g: torch.optim.Adam(g, lr=lr, betas=(0.0, 0.999)), steps)
     oadam = _bilinear_distances(lambda g: OptimisticAdam(g, lr=lr, betas=(0.0, 0.999)), steps)
     # simultaneous gradient descent-ascent: |z| grows by sqrt(1 + lr^2) per step
     assert gda[-1] > 10 * START
-    # simultaneous Adam spirals out as well (measured ~3.5)
-    assert adam[-1] > 2 * START and max(adam[-200:]) > 2 * START
-    # optimistic Adam contracts to the equilibrium
-    assert oadam[-1] < 1e-3 and max(oadam[-200:]) < 1e-3
+    # simultaneous Adam spirals out as well (measured ~4.7)
+    assert min(adam[-100:]) > 2 * START
+    # optimistic Adam contracts to the equilibrium (measured ~1e-28)
+    assert max(oadam[-100:]) < 1e-6
 
 
 def test_bilinear_game_with_swamy_betas_stays_within_order_lr():
     """betas=(0, 0.01) normalise every step to ~lr: an O(lr) orbit around the equilibrium, not divergence."""
-    lr, steps = 0.05, 3000
+    lr, steps = 0.1, 1000
     adam = _bilinear_distances(lambda g: torch.optim.Adam(g, lr=lr, betas=(0.0, 0.01)), steps)
     oadam = _bilinear_distances(lambda g: OptimisticAdam(g, lr=lr, betas=(0.0, 0.01)), steps)
-    assert min(adam[-200:]) > START
-    assert max(oadam[-200:]) < 3 * lr
+    assert min(adam[-100:]) > 1.5 * START  # measured ~3.0
+    assert max(oadam[-100:]) < 3 * lr  # measured ~0.25
 
 
 def test_update_rule_is_two_u_t_minus_u_previous():
@@ -178,7 +178,7 @@ def test_closure_is_evaluated_and_returned():
         loss.backward()
         return loss
 
-    assert float(opt.step(closure)) == 9.0
+    assert opt.step(closure).item() == 9.0
     assert float(p) < 3.0
 
 

@@ -1,0 +1,257 @@
+"""MinimaxIVLoss: values, masking, key remapping, gradient routing, and the 2SLS equilibrium."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from c2l_rl import MinimaxIVLoss, OptimisticAdam
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _batch(n=4, t=7, ds=3, da=2, seed=0, lag=2):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, t, ds, generator=g)
+    iv = torch.zeros_like(obs)
+    iv[:, lag:] = obs[:, :-lag]
+    iv_mask = torch.zeros(n, t, dtype=torch.bool)
+    iv_mask[:, lag:] = True
+    mask = torch.ones(n, t, dtype=torch.bool)
+    mask[0, -2:] = False  # a shorter trajectory, padded
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.randn(n, t, da, generator=g),
+            "iv_observation": iv,
+            "iv_mask": iv_mask & mask,
+            ("collector", "mask"): mask,
+        },
+        batch_size=[n, t],
+    )
+
+
+def _nets(ds=3, da=2, seed=0):
+    torch.manual_seed(seed)
+    actor = TensorDictModule(nn.Linear(ds, da), in_keys=["observation"], out_keys=["action"])
+    return actor, nn.Linear(ds, da)
+
+
+def _manual(actor, f, data, bc_coeff=0.0, penalty=0.0):
+    valid = data["iv_mask"] & data["collector", "mask"]
+    s, a, z = data["observation"][valid], data["action"][valid], data["iv_observation"][valid]
+    pred, crit = actor.module(s), f(z)
+    da = a.shape[-1]
+    game_actor = (2 * (a - pred) * crit.detach()).sum() / (valid.sum() * da)
+    mse = (a - pred).pow(2).sum() / (valid.sum() * da)
+    objective = (2 * (a - pred.detach()) * crit - crit.pow(2)).sum() / (valid.sum() * da)
+    return game_actor + bc_coeff * mse, -objective + penalty * torch.linalg.norm(crit), objective, mse
+
+
+def test_values_match_the_game_on_valid_steps():
+    actor, f = _nets()
+    data = _batch()
+    loss = MinimaxIVLoss(actor, f, bc_coeff=0.3, discriminator_penalty=0.01)
+    out = loss(data)
+    la, ld, objective, mse = _manual(actor, f, data, bc_coeff=0.3, penalty=0.01)
+    torch.testing.assert_close(out["loss_actor"], la)
+    torch.testing.assert_close(out["loss_discriminator"], ld)
+    torch.testing.assert_close(out["game_value"], objective)
+    torch.testing.assert_close(out["residual_mse"], mse)
+    assert set(out.keys()) == set(loss.out_keys)
+    assert not out["game_value"].requires_grad and out["loss_actor"].requires_grad
+
+
+def test_flat_batch_gives_the_same_losses_as_the_trajectory_layout():
+    actor, f = _nets()
+    data = _batch()
+    loss = MinimaxIVLoss(actor, f)
+    flat = data.reshape(-1)
+    for key in loss.out_keys:
+        torch.testing.assert_close(loss(data)[key], loss(flat)[key])
+    # and only the valid rows matter: dropping the others changes nothing
+    valid = flat["iv_mask"] & flat["collector", "mask"]
+    for key in loss.out_keys:
+        torch.testing.assert_close(loss(flat[valid])[key], loss(flat)[key])
+
+
+def test_masked_steps_do_not_change_values_or_gradients_even_when_nan():
+    actor, f = _nets()
+    data = _batch()
+    loss = MinimaxIVLoss(actor, f)
+    invalid = ~(data["iv_mask"] & data["collector", "mask"])
+    corrupted = data.clone()
+    for key in ("observation", "action", "iv_observation"):
+        corrupted[key][invalid] = float("nan")
+
+    def grads(batch):
+        loss.zero_grad()
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_discriminator"]).backward()
+        return out, [p.grad.clone() for p in loss.parameters()]
+
+    out1, g1 = grads(data)
+    out2, g2 = grads(corrupted)
+    for key in loss.out_keys:
+        torch.testing.assert_close(out1[key], out2[key])
+    for a, b in zip(g1, g2):
+        assert torch.isfinite(b).all()
+        torch.testing.assert_close(a, b)
+
+
+def test_set_keys_remaps_every_input():
+    actor, f = _nets()
+    data = _batch()
+    renamed = TensorDict(
+        {
+            "obs": data["observation"],
+            ("demo", "act"): data["action"],
+            "z": data["iv_observation"],
+            "z_ok": data["iv_mask"],
+            ("meta", "real"): data["collector", "mask"],
+        },
+        batch_size=data.batch_size,
+    )
+    loss = MinimaxIVLoss(actor, f)
+    expected = loss(data)
+    loss.set_keys(observation="obs", action=("demo", "act"), iv_observation="z", iv_mask="z_ok", mask=("meta", "real"))
+    out = loss(renamed)
+    for key in loss.out_keys:
+        torch.testing.assert_close(out[key], expected[key])
+    assert ("demo", "act") in loss.in_keys and "z" in loss.in_keys
+    with pytest.raises(KeyError, match="set_keys"):
+        loss(data)
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(instrument="z")
+
+
+def test_networks_are_fed_by_the_loss_keys_whatever_their_own_in_keys():
+    actor, f = _nets()
+    data = _batch()
+    # a discriminator module that declares "observation" as its input still receives s_{t-k}
+    f_td = TensorDictModule(f, in_keys=["observation"], out_keys=["critic"])
+    expected = MinimaxIVLoss(actor, f)(data)
+    out = MinimaxIVLoss(actor, f_td)(data)
+    for key in ("loss_actor", "loss_discriminator"):
+        torch.testing.assert_close(out[key], expected[key])
+
+
+def test_each_loss_depends_only_on_its_own_player():
+    actor, f = _nets()
+    data = _batch()
+    loss = MinimaxIVLoss(actor, f, bc_coeff=0.5, discriminator_penalty=0.1)
+    actor_params = list(loss.actor_network_params.values(True, True))
+    disc_params = list(loss.discriminator_network_params.values(True, True))
+    out = loss(data)
+    cross = torch.autograd.grad(out["loss_actor"], disc_params, allow_unused=True, retain_graph=True)
+    assert all(g is None for g in cross)
+    cross = torch.autograd.grad(out["loss_discriminator"], actor_params, allow_unused=True, retain_graph=True)
+    assert all(g is None for g in cross)
+    own_actor = torch.autograd.grad(out["loss_actor"], actor_params, retain_graph=True)
+    own_disc = torch.autograd.grad(out["loss_discriminator"], disc_params, retain_graph=True)
+    # one backward of the sum gives each player exactly its own gradient
+    (out["loss_actor"] + out["loss_discriminator"]).backward()
+    for p, g in zip(actor_params + disc_params, own_actor + own_disc):
+        torch.testing.assert_close(p.grad, g)
+    # the actor descends L and the adversary ascends it: d loss_actor / d pred = -2 f / n
+    assert any(g.abs().sum() > 0 for g in own_actor) and any(g.abs().sum() > 0 for g in own_disc)
+
+
+def test_loss_parameters_are_the_networks_parameters():
+    actor, f = _nets()
+    loss = MinimaxIVLoss(actor, f)
+    assert {id(p) for p in loss.parameters()} == {id(p) for p in [*actor.parameters(), *f.parameters()]}
+
+
+def test_equilibrium_of_linear_players_is_the_2sls_estimate():
+    """Linear pi and linear f on a confounded linear-Gaussian-instrument toy: the game's solution is 2SLS."""
+    g = torch.Generator().manual_seed(0)
+    n, ds, da = 3000, 3, 2
+    z = torch.randn(n, ds, generator=g)
+    u = torch.randn(n, 1, generator=g)
+    s = z @ torch.randn(ds, ds, generator=g) + u + 0.3 * torch.randn(n, ds, generator=g)
+    K = torch.randn(da, ds, generator=g)
+    a = s @ K.T + 2.0 * u + 0.3 * torch.randn(n, da, generator=g) + 0.5
+    data = TensorDict(observation=s, action=a, iv_observation=z, iv_mask=torch.ones(n, dtype=torch.bool),
+                      batch_size=[n])
+    one = torch.ones(n, 1)
+    z1, s1 = torch.cat([z, one], 1).double(), torch.cat([s, one], 1).double()
+    w_2sls = torch.linalg.solve(z1.T @ s1, z1.T @ a.double()).T  # a = W [s, 1]
+    w_ols = torch.linalg.lstsq(s1, a.double()).solution.T
+    assert (w_ols - w_2sls).norm() / w_2sls.norm() > 0.1  # the toy is confounded: OLS is far off
+
+    actor, f = _nets(seed=1)
+    loss = MinimaxIVLoss(actor, f, discriminator_penalty=0.0)
+    steps = 600
+    opt = OptimisticAdam([{"params": list(actor.parameters())}, {"params": list(f.parameters())}],
+                         lr=1e-2, betas=(0.0, 0.99))
+    schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
+    for _ in range(steps):
+        out = loss(data)
+        opt.zero_grad()
+        (out["loss_actor"] + out["loss_discriminator"]).backward()
+        opt.step()
+        schedule.step()
+    w = torch.cat([actor.module.weight, actor.module.bias[:, None]], 1).detach().double()
+    assert (w - w_2sls).norm() / w_2sls.norm() < 1e-3
+    # at the equilibrium the adversary's best response to the IV residual vanishes
+    assert float(out["discriminator_mse"]) < 1e-4
+
+
+def test_bc_coeff_and_penalty_enter_their_own_losses():
+    actor, f = _nets()
+    data = _batch()
+    base = MinimaxIVLoss(actor, f, discriminator_penalty=0.0)(data)
+    reg = MinimaxIVLoss(actor, f, bc_coeff=2.0, discriminator_penalty=0.5)(data)
+    torch.testing.assert_close(reg["loss_actor"], base["loss_actor"] + 2.0 * base["residual_mse"])
+    valid = data["iv_mask"] & data["collector", "mask"]
+    norm = torch.linalg.norm(f(data["iv_observation"][valid]))
+    torch.testing.assert_close(reg["loss_discriminator"], base["loss_discriminator"] + 0.5 * norm)
+
+
+def test_plain_module_actor_is_wrapped():
+    torch.manual_seed(0)
+    lin_a, lin_f = nn.Linear(3, 2), nn.Linear(3, 2)
+    data = _batch()
+    out = MinimaxIVLoss(lin_a, lin_f)(data)
+    expected = MinimaxIVLoss(TensorDictModule(lin_a, ["observation"], ["action"]), lin_f)(data)
+    torch.testing.assert_close(out["loss_actor"], expected["loss_actor"])
+
+
+def test_input_validation():
+    actor, f = _nets()
+    data = _batch()
+    with pytest.raises(ValueError, match="action-sized"):
+        MinimaxIVLoss(actor, nn.Linear(3, 5))(data)
+    with pytest.raises(ValueError, match="share parameters"):
+        MinimaxIVLoss(actor, actor.module)
+    two_inputs = TensorDictModule(nn.Bilinear(3, 3, 2), in_keys=["observation", "iv_observation"], out_keys=["action"])
+    with pytest.raises(ValueError, match="exactly one input"):
+        MinimaxIVLoss(two_inputs, f)
+    with pytest.raises(ValueError, match="bc_coeff"):
+        MinimaxIVLoss(actor, f, bc_coeff=-1.0)
+    with pytest.raises(ValueError, match="discriminator_penalty"):
+        MinimaxIVLoss(actor, f, discriminator_penalty=float("nan"))
+    loss = MinimaxIVLoss(actor, f)
+    no_valid = data.clone()
+    no_valid["iv_mask"] = torch.zeros_like(no_valid["iv_mask"])
+    with pytest.raises(ValueError, match="no valid step"):
+        loss(no_valid)
+    bad = data.clone()
+    bad["action"][1, 4, 0] = float("inf")
+    with pytest.raises(ValueError, match="action has NaN or inf"):
+        loss(bad)
+    with pytest.raises(KeyError, match="IVFinder"):
+        loss(data.exclude("iv_mask"))
+    wrong_mask = data.clone()
+    wrong_mask["iv_mask"] = wrong_mask["iv_mask"].float()
+    with pytest.raises(ValueError, match="bool"):
+        loss(wrong_mask)
