@@ -6,7 +6,10 @@ batch excluded as warm-up):
 * ``(i)   gym loop``      plain gymnasium ``env.step`` loop (Linear: the same dynamics in numpy);
 * ``(ii)  torchrl``       TorchRL ``GymEnv`` + ``Collector`` (Linear: ``LinearSystemEnv`` alone);
 * ``(ii+) make_env``      :func:`c2l_rl.make_env` (sim_state recording, StepCounter, RewardSum) + ``Collector``;
-* ``(iii) confounded``    :func:`~c2l_rl.data.demonstrations.make_confounded_env` (make_env + ConfoundingNoise) + ``Collector``;
+* ``(iii) confounded``    make_env + ConfoundingNoise appended to its Compose (as
+  :func:`~c2l_rl.data.demonstrations.collect_demonstrations` builds it) + ``Collector``;
+* ``(iii') own layer``    :func:`~c2l_rl.data.demonstrations.make_confounded_env` (the transform on its own
+  ``TransformedEnv`` layer, which also records in bare ``env.step``) + ``Collector``;
 * ``ParallelEnv x2``      ``TransformedEnv(ParallelEnv(2, make_env), ConfoundingNoise)`` + ``Collector``;
 * ``MultiSync x2``        ``MultiSyncCollector`` with 2 workers, each collecting a confounded env.
 
@@ -129,6 +132,15 @@ def collector_rate(env, frames: int, clock) -> float:
 
 
 def confounded(env_name: str, seed: int = 0):
+    """make_env + ConfoundingNoise in its Compose, as collect_demonstrations builds it."""
+    from c2l_rl import ConfoundingNoise
+
+    cn = ConfoundingNoise(**CONFOUNDING, seed=seed)
+    cn.__dict__["_warned_composed"] = True  # collectors record through step_and_maybe_reset
+    return make_env(env_name, seed=seed).append_transform(cn)
+
+
+def confounded_own_layer(env_name: str, seed: int = 0):
     return make_confounded_env(env_name, seed=seed, **CONFOUNDING)
 
 
@@ -172,6 +184,7 @@ def measure(env_name: str, frames: int, repeats: int, batched: bool) -> dict[str
         "(ii) torchrl": lambda clock: collector_rate(torchrl_baseline(env_name), frames, clock),
         "(ii+) make_env": lambda clock: collector_rate(make_env(env_name, seed=0), frames, clock),
         "(iii) confounded": lambda clock: collector_rate(confounded(env_name), frames, clock),
+        "(iii') own layer": lambda clock: collector_rate(confounded_own_layer(env_name), frames, clock),
     }
     results = {name: {"cpu": 0.0, "wall": 0.0} for name in cases}
     for _ in range(repeats):

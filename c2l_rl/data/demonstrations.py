@@ -204,7 +204,14 @@ def _build_env(env, *, confounding, num_envs: int, max_steps: int, parallel: boo
     if existing is not None:
         return base, existing, owns
     cn = _as_confounding(confounding)
-    return TransformedEnv(base, cn, auto_unwrap=False), cn, owns
+    if isinstance(base, TransformedEnv):
+        # Join the env's own Compose (one TransformedEnv layer less per step). There the
+        # transform records through the collector's step_and_maybe_reset, which is all
+        # collection uses, so its warning about bare env.step() does not apply.
+        cn.__dict__["_warned_composed"] = True
+        base.append_transform(cn)
+        return base, cn, owns
+    return TransformedEnv(base, cn), cn, owns
 
 
 # --------------------------------------------------------------- collection

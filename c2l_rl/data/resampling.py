@@ -206,10 +206,11 @@ def usable_iv_steps(data: TensorDictBase, lag: int) -> torch.Tensor:
 
 
 def _rollouts(env, policy, starts, lag, deterministic, observation_key) -> torch.Tensor:
-    if not getattr(env, "_supports_set_state", False):
+    if not getattr(env, "_supports_set_state", False) or "sim_state" not in env.state_spec.keys(True, True):
         raise ValueError(
-            f"{type(env).__name__} cannot be restored to a recorded state (reset(td, set_state=True)); "
-            "use a c2l_rl.make_env env, or a SerialEnv/ParallelEnv of them."
+            f"{type(env).__name__} cannot be restored to a recorded 'sim_state' (it must support "
+            "reset(td, set_state=True) and declare 'sim_state' in its state spec); use a c2l_rl.make_env "
+            "env, or a SerialEnv/ParallelEnv of them."
         )
     if env.batch_dims > 1:
         raise ValueError(f"env must have batch size [] or [B], got {tuple(env.batch_size)}.")

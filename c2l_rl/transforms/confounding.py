@@ -101,6 +101,14 @@ CONFOUNDER_HISTORY_KEY = "confounder_history"
 # Tag mixed into the seed so that the confounder stream never equals an env's
 # ``default_rng(seed)`` stream when both are given the same integer seed.
 _STREAM_TAG = 0xC0F0
+# Steps of confounders drawn per generator call.
+_BLOCK_STEPS = 64
+
+
+def _set(tensordict: TensorDictBase, key: str, value: torch.Tensor) -> None:
+    # The per-step records are derived from entries of the same tensordict (right batch
+    # size and device), so the hot path skips TensorDict.set's validation (~1 us a call).
+    tensordict._set_str(key, value, validated=True, inplace=False)
 
 
 def _finite_nonnegative(name: str, value) -> float:
@@ -200,6 +208,8 @@ class ConfoundingNoise(Transform):
             )
         if not all(math.isfinite(w) for w in weights):
             raise ValueError(f"weights must be finite, got {weights}.")
+        if not isinstance(action_key, str):
+            raise ValueError(f"action_key must be a string (a root key), got {action_key!r}.")
         super().__init__(in_keys=[], out_keys=[])
         self.duration = duration
         self.distribution = distribution
@@ -210,11 +220,11 @@ class ConfoundingNoise(Transform):
         self.standardize = bool(standardize)
         self.shared = bool(shared)
         self.action_key = action_key
-        self._weights_t = torch.tensor(weights, dtype=torch.float32).view(1, -1)  # c as a row
         self._bounds: tuple | None | bool = False  # False: not looked up yet
         self._pending = None  # (tensordict, commanded action) between inv() and _step()
         self._recorded_commanded = None  # what inv() recorded, so the post-step hook does not redo it
         self._step_records = None  # what _inv_call sent, for the post-step hook to record
+        self._mixing = None  # see _mixing_matrix
         self.set_seed(seed)
 
     # ------------------------------------------------------------ config / seeding
@@ -243,6 +253,7 @@ class ConfoundingNoise(Transform):
             raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}.")
         self.seed = int(seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), _STREAM_TAG]))
+        self.__dict__["_block"], self.__dict__["_block_index"] = None, 0
 
     def set_container(self, container) -> None:
         super().set_container(container)
@@ -272,18 +283,36 @@ class ConfoundingNoise(Transform):
             return torch.zeros(tuple(shape), dtype=torch.float32)
         return self._draw(shape, self.distribution, self._dist_params, self.scale)
 
+    def _next_confounders(self, shape) -> torch.Tensor:
+        """One step's new confounders, drawn in blocks of steps (one generator call per block)."""
+        state = self.__dict__
+        block, index = state["_block"], state["_block_index"]
+        if block is None or index == block.shape[0] or block.shape[1:] != shape:
+            block, index = self._draw_confounders((_BLOCK_STEPS, *shape)), 0
+            state["_block"] = block
+        state["_block_index"] = index + 1
+        return block[index]
+
     def _noise_from_history(self, history: torch.Tensor, action_dim: int) -> torch.Tensor:
         """``sum_j c_j u_{t-j}`` (broadcast to the action dims) plus a fresh ``e_t``."""
-        if self._weights_t.device != history.device:
-            self._weights_t = self._weights_t.to(history.device)
-        noise = (self._weights_t @ history).squeeze(-2)  # [1, d] @ [..., d, m] -> [..., m]
-        if noise.shape[-1] != action_dim:
-            noise = noise.expand(*noise.shape[:-1], action_dim)
+        mixing = self.__dict__["_mixing"]
+        if mixing is None or mixing.shape[-1] != action_dim or mixing.device != history.device:
+            mixing = self._mixing_matrix(history.shape[-1], action_dim).to(history.device)
+            self.__dict__["_mixing"] = mixing
+        noise = history.flatten(-2) @ mixing  # one matmul: [..., d*m] @ [d*m, da]
         if self.action_noise_scale > 0:
             e = self._draw(noise.shape, self.action_noise_distribution, self._action_noise_params,
                            self.action_noise_scale).to(noise.device)
-            return noise + e
-        return noise.contiguous()
+            noise = noise + e
+        return noise
+
+    def _mixing_matrix(self, m: int, action_dim: int) -> torch.Tensor:
+        """``M`` with ``history.flatten(-2) @ M = sum_j c_j u_{t-j}`` on every action dim."""
+        weights = torch.tensor(self.weights, dtype=torch.float32)
+        if m == 1:
+            return weights[:, None].expand(self.duration, action_dim).clone()
+        eye = torch.eye(action_dim, dtype=torch.float32)
+        return (weights[:, None, None] * eye).reshape(self.duration * action_dim, action_dim)
 
     # ---------------------------------------------------------------- env specs
     def _action_spec(self):
@@ -397,11 +426,11 @@ class ConfoundingNoise(Transform):
 
     def _write(self, root: TensorDictBase, records: tuple) -> None:
         policy_action, commanded, executed, noise, confounder = records
-        root.set(EXPERT_ACTION_KEY, policy_action)
-        root.set(EXECUTED_ACTION_KEY, executed)
-        root.set(CONFOUNDER_KEY, confounder)
-        root.set(CONFOUNDING_NOISE_KEY, noise)
-        root.set(self.action_key, commanded)
+        _set(root, EXPERT_ACTION_KEY, policy_action)
+        _set(root, EXECUTED_ACTION_KEY, executed)
+        _set(root, CONFOUNDER_KEY, confounder)
+        _set(root, CONFOUNDING_NOISE_KEY, noise)
+        _set(root, self.action_key, commanded)
 
     def _finish_pending(self) -> None:
         # inv() left the executed action under "action" for the wrapped env to read;
@@ -412,7 +441,7 @@ class ConfoundingNoise(Transform):
         if pending is not None:
             state["_pending"] = None
             root, commanded = pending
-            root.set(self.action_key, commanded)
+            _set(root, self.action_key, commanded)
             state["_recorded_commanded"] = commanded
 
     # ------------------------------------------------------------- env hooks
@@ -426,7 +455,7 @@ class ConfoundingNoise(Transform):
             return tensordict
         records = self._compute(tensordict)
         self._write(tensordict, records)
-        tensordict.set(self.action_key, records[2])
+        _set(tensordict, self.action_key, records[2])
         self.__dict__["_pending"] = (tensordict, records[1])
         self.__dict__["_step_records"] = records  # for the hook, should inv() have got a copy
         return tensordict
@@ -437,7 +466,7 @@ class ConfoundingNoise(Transform):
         if self._env() is None:
             return tensordict
         records = self._compute(tensordict)
-        tensordict.set(self.action_key, records[2])
+        _set(tensordict, self.action_key, records[2])
         self.__dict__["_step_records"] = records
         return tensordict
 
@@ -489,13 +518,15 @@ class ConfoundingNoise(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         self._finish_pending()
         history = self._history(tensordict)
-        u = self._draw_confounders(history.shape[:-2] + history.shape[-1:]).to(history.device)
+        u = self._next_confounders(history.shape[:-2] + history.shape[-1:])
+        if u.device != history.device:
+            u = u.to(history.device)
         new_history = torch.cat([u.unsqueeze(-2), history[..., :-1, :]], dim=-2)
         stepped = tensordict.get("_step", None)
         if stepped is not None and not bool(stepped.all()):
             keep = ~stepped.reshape(history.shape[:-2])  # rows that did not step keep their history
             new_history[keep] = history[keep]
-        next_tensordict.set(CONFOUNDER_HISTORY_KEY, new_history)
+        _set(next_tensordict, CONFOUNDER_HISTORY_KEY, new_history)
         return next_tensordict
 
     # ---------------------------------------------------------------- offline

@@ -13,10 +13,11 @@ Where it works:
 
 * **offline** (``transform(data)``): on ``[N, T]`` demonstrations (episodes end at
   ``("next", "done")``; padding ``("collector", "mask")`` is never crossed) and on flat ``[M]``
-  data with ``("collector", "traj_ids")`` whose trajectories are complete and in time order
-  (e.g. ``data[data["collector", "mask"]]``). When ``"step_count"`` is present, a pair is kept
-  only if the two steps are exactly ``k`` apart, so an incomplete flat batch yields
-  ``iv_mask = False`` rather than a wrong instrument.
+  data with ``("collector", "traj_ids")``. With a ``"step_count"`` entry (``make_env`` envs
+  record it) flat steps are matched exactly by (trajectory, step), in any order and in any
+  subset: a step whose ``s_{t-k}`` is not in the batch gets ``iv_mask = False``, never a
+  wrong instrument. Without it, each trajectory's steps must be complete and in time order
+  (e.g. ``data[data["collector", "mask"]]``).
 * **as a replay-buffer transform**: a random sample does not hold ``s_{t-k}``, so the buffer
   annotates on ``extend`` (TorchRL calls the transform's inverse there) and sampling passes the
   stored annotation through: ``TensorDictReplayBuffer(storage=..., transform=IVFinder(lag=k))``
@@ -174,25 +175,44 @@ class IVFinder(Transform):
                 f"IVFinder annotates [N, T] demonstrations or flat [M] steps; got batch size "
                 f"{tuple(tensordict.batch_size)}."
             )
-        seg = segment_episodes(tensordict, keys=self.data_keys)
         obs = tensordict.get(self.observation_key)
-        flat_obs = obs.reshape(seg.total, *obs.shape[tensordict.batch_dims:])
-        rows = torch.nonzero(seg.step >= k).flatten()
-        src, lagged = seg.order[rows], seg.order[rows - k]
+        total = tensordict.batch_size.numel()
+        flat_obs = obs.reshape(total, *obs.shape[tensordict.batch_dims:])
         step_count = tensordict.get(self.step_count_key, None)
-        if step_count is not None and tensordict.batch_dims == 1:
-            count = step_count.reshape(seg.total, -1)[:, 0]
-            consecutive = (count[src] - count[lagged]) == k
-            src, lagged = src[consecutive], lagged[consecutive]
+        if tensordict.batch_dims == 1 and step_count is not None:
+            src, lagged = self._match_by_step_count(tensordict, step_count.reshape(total, -1)[:, 0], k)
+        else:
+            seg = segment_episodes(tensordict, keys=self.data_keys)
+            rows = torch.nonzero(seg.step >= k).flatten()
+            src, lagged = seg.order[rows], seg.order[rows - k]
         iv_obs = torch.zeros_like(flat_obs)
         iv_obs[src] = flat_obs[lagged]
-        mask = torch.zeros(seg.total, dtype=torch.bool, device=obs.device)
+        mask = torch.zeros(total, dtype=torch.bool, device=obs.device)
         mask[src] = True
         batch = tensordict.batch_size
         tensordict.set(self.iv_observation_key, iv_obs.reshape(obs.shape))
         tensordict.set(self.iv_mask_key, mask.reshape(batch))
         tensordict.set(self.iv_lag_key, torch.full(batch, k, dtype=torch.int64, device=obs.device))
         return tensordict
+
+    def _match_by_step_count(self, tensordict, count: torch.Tensor, k: int):
+        """Flat data with step counts: pair each step with the step of its trajectory ``k`` earlier, if present."""
+        ids = tensordict.get(self.data_keys["traj_ids"], None)
+        if ids is None:
+            raise ValueError(
+                f"Flat [M] data needs trajectory ids under {self.data_keys['traj_ids']!r} to find s_(t-k); "
+                "annotate the [N, T] dataset instead, or keep ('collector', 'traj_ids')."
+            )
+        ids = ids.reshape(-1).long()
+        count = count.long()
+        span = int(count.max()) + k + 1
+        key = (ids - int(ids.min())) * span + count
+        order = torch.argsort(key)
+        wanted = key - k
+        pos = torch.searchsorted(key[order], wanted).clamp(max=key.numel() - 1)
+        found = (key[order][pos] == wanted) & (count >= k)
+        src = torch.nonzero(found).flatten()
+        return src, order[pos[src]]
 
     def _annotated(self, tensordict: TensorDictBase) -> bool:
         lag = tensordict.get(self.iv_lag_key, None)

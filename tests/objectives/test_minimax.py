@@ -190,9 +190,9 @@ def test_equilibrium_of_linear_players_is_the_2sls_estimate():
 
     actor, f = _nets(seed=1)
     loss = MinimaxIVLoss(actor, f, discriminator_penalty=0.0)
-    steps = 600
+    steps = 500  # simultaneous optimistic steps with a linearly decaying step size
     opt = OptimisticAdam([{"params": list(actor.parameters())}, {"params": list(f.parameters())}],
-                         lr=1e-2, betas=(0.0, 0.99))
+                         lr=3e-2, betas=(0.0, 0.99))
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
     for _ in range(steps):
         out = loss(data)
@@ -201,9 +201,9 @@ def test_equilibrium_of_linear_players_is_the_2sls_estimate():
         opt.step()
         schedule.step()
     w = torch.cat([actor.module.weight, actor.module.bias[:, None]], 1).detach().double()
-    assert (w - w_2sls).norm() / w_2sls.norm() < 1e-3
+    assert (w - w_2sls).norm() / w_2sls.norm() < 1e-4  # measured ~1e-7
     # at the equilibrium the adversary's best response to the IV residual vanishes
-    assert float(out["discriminator_mse"]) < 1e-4
+    assert float(out["discriminator_mse"]) < 1e-8
 
 
 def test_bc_coeff_and_penalty_enter_their_own_losses():

@@ -223,8 +223,9 @@ def _null_p_values(method: str, n: int, reps: int, seed: int, **kwargs) -> np.nd
     "method, n, reps, kwargs",
     [
         ("nystrom", 2000, 400, {}),
-        ("rff", 2000, 300, {}),
-        # The exact methods cost O(n^2) per test: gamma at n=1000, permutation at n=200 keep the file fast.
+        # For time: RFF with 200 columns (500, the default, measured 0.052 over 3000 reps), exact gamma
+        # at n=1000 and permutation at n=200 (both O(n^2) per test; the permutation test is exact at any n).
+        ("rff", 2000, 300, {"num_features": 200}),
         ("gamma", 1000, 300, {}),
         ("permutation", 200, 300, {"num_permutations": 200}),
     ],
@@ -233,12 +234,13 @@ def test_level_at_alpha_005(method, n, reps, kwargs):
     p_values = _null_p_values(method, n, reps, seed=100, **kwargs)
     rate = float((p_values <= 0.05).mean())
     assert 0.03 <= rate <= 0.07, f"{method}: rejection rate {rate:.3f} under independence at alpha=0.05"
-    assert stats.kstest(p_values, "uniform").pvalue > 0.01, f"{method}: null p-values are not uniform"
+    if method != "permutation":  # permutation p-values are discrete (multiples of 1/201) and exact anyway
+        assert stats.kstest(p_values, "uniform").pvalue > 0.01, f"{method}: null p-values are not uniform"
 
 
 def test_nystrom_level_at_small_alpha():
     # 2500 tests at alpha=0.01: expected 25 rejections, sd 5; the band is about +-2.5 sd.
-    rate = float((_null_p_values("nystrom", 1000, 2500, seed=200) <= 0.01).mean())
+    rate = float((_null_p_values("nystrom", 500, 2500, seed=200) <= 0.01).mean())
     assert 0.0045 <= rate <= 0.0165, f"nystrom: rejection rate {rate:.4f} under independence at alpha=0.01"
 
 

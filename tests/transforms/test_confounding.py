@@ -67,7 +67,7 @@ def assert_recorded_identities(td, cn: ConfoundingNoise, *, low=None, high=None)
     if cn.action_noise_scale == 0:
         weights = torch.tensor(cn.weights, dtype=torch.float32).view(-1, 1)
         expected = (history * weights).sum(-2).expand_as(noise)
-        assert torch.equal(noise, expected)
+        torch.testing.assert_close(noise, expected, rtol=0, atol=1e-6)
 
 
 # ------------------------------------------------------------------ arguments

@@ -1,0 +1,10 @@
+# @package _global_
+# Full T2 profile: 5 seeds (the paper's), the env's training length, 20 evaluation episodes.
+profile_name: full
+max_steps_cap: null
+eval_episodes: 20
+hydra:
+  sweeper:
+    params:
+      num_trajectories: 10,20,30,40,50
+      seed: range(0,5)

@@ -1,0 +1,360 @@
+"""Figures and tables of the T1 / T2 sweeps, laid out like the paper's, from the sweeps' JSON rows.
+
+Reads ``<results>/iv/<profile>/<env>/*.json`` (``recipes/sweep_iv.py``) and
+``<results>/policy/<profile>/<env>/*.json`` (``recipes/sweep_policy.py``) and writes, one panel per
+env:
+
+* ``iv_trajectories_<profile>.png``: identification accuracy (exact ``lag == d-1`` and valid
+  ``lag >= d-1``) vs the number of trajectories ``N`` (d = 3, and the 2-TCN case d = 2);
+* ``iv_durations_<profile>.png``: accuracy vs the confounding duration ``d`` (N = 50);
+* ``iv_distributions_<profile>.png``: accuracy per confounder distribution (N = 50, d = 3);
+* ``policy_<setting>_<profile>.png`` (setting = confounded, unconfounded): action MSE (top row)
+  and return (bottom row) vs ``N`` per method, mean ± 1 std over seeds as bands;
+* ``policy_intro_<profile>.png``: BC / DoubIL / ResiduIL on 2-TCN vs 3-TCN data (the paper's
+  introduction figure).
+
+Error bars of accuracies are ±1 binomial standard error ``sqrt(p (1 - p) / n)``. The return
+panel shows the normalised return ``(J - J_random) / (J_expert - J_random)`` for the gym envs and
+the raw return for ``Linear`` (whose random-action return is so low that every policy normalises
+to ~1). ``--tables FILE`` also writes the numbers as Markdown tables.
+
+Usage::
+
+    python recipes/plot_results.py --profile quick --out docs/figures --tables outputs/sweeps/tables_quick.md
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import warnings
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sweep_utils import load_rows  # noqa: E402
+
+ENV_ORDER = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet", "Linear")
+METHOD_ORDER = ("bc", "doubil", "residuil", "c2l", "c2l_star")
+METHOD_LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*"}
+METHOD_COLORS = {"bc": "tab:gray", "doubil": "tab:blue", "residuil": "tab:green", "c2l": "tab:orange",
+                 "c2l_star": "tab:red"}
+DISTRIBUTION_ORDER = ("normal", "uniform", "gamma", "exponential", "lognormal", "beta", "laplace", "student_t")
+TRAJECTORIES = (10, 20, 30, 40, 50)
+
+
+# ----------------------------------------------------------------------------- statistics
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample std (0 for a single value); ``(nan, nan)`` for none."""
+    values = [v for v in values if v is not None and math.isfinite(v)]
+    if not values:
+        return math.nan, math.nan
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return mean, 0.0
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+
+
+def rate(flags: list[bool]) -> tuple[float, float, int]:
+    """Proportion, its binomial standard error, and the count."""
+    n = len(flags)
+    if n == 0:
+        return math.nan, math.nan, 0
+    p = sum(bool(f) for f in flags) / n
+    return p, math.sqrt(p * (1 - p) / n), n
+
+
+# ----------------------------------------------------------------------------- loading
+def load_sweep(results: Path, sweep: str, profile: str) -> dict[str, list[dict]]:
+    """``{env: rows}`` of one sweep and profile; warns when an env mixes settings."""
+    by_env = defaultdict(list)
+    for row in load_rows(Path(results) / sweep / profile):
+        by_env[row["env"]].append(row)
+    for env, rows in by_env.items():
+        hashes = {r["settings_hash"] for r in rows}
+        if len(hashes) > 1:
+            warnings.warn(f"{sweep}/{profile}/{env}: rows from {len(hashes)} different settings are mixed "
+                          f"({sorted(hashes)}); re-run the sweep or use a separate tag.", stacklevel=2)
+    return dict(by_env)
+
+
+def ordered_envs(envs) -> list[str]:
+    return [e for e in ENV_ORDER if e in envs] + sorted(e for e in envs if e not in ENV_ORDER)
+
+
+def iv_cells(rows: list[dict], *, duration=None, distribution=None, num_trajectories=None) -> dict:
+    """Rows of T1 grouped by cell coordinates ``(d, distribution, N)`` after filtering."""
+    cells = defaultdict(list)
+    for r in rows:
+        if duration is not None and r["duration"] != duration:
+            continue
+        if distribution is not None and r["distribution"] != distribution:
+            continue
+        if num_trajectories is not None and r["num_trajectories"] != num_trajectories:
+            continue
+        cells[(r["duration"], r["distribution"], r["num_trajectories"])].append(r)
+    return cells
+
+
+# ----------------------------------------------------------------------------- T1 figures
+def _panels(n: int, *, rows: int = 1, width: float = 3.6, height: float = 3.0):
+    fig, axes = plt.subplots(rows, n, figsize=(width * n, height * rows), squeeze=False)
+    return fig, axes
+
+
+def _accuracy_line(ax, xs, groups, *, label_prefix="", style="-", color_exact="tab:red", color_valid="tab:blue"):
+    for key, color, name in (("exact", color_exact, "exact (k = d-1)"), ("valid", color_valid, "valid (k ≥ d-1)")):
+        stats = [rate([r[key] for r in g]) for g in groups]
+        ys = [s[0] for s in stats]
+        es = [s[1] for s in stats]
+        ax.errorbar(xs, ys, yerr=es, fmt=style + "o", color=color, capsize=3, ms=4,
+                    label=f"{label_prefix}{name}")
+
+
+def plot_iv_trajectories(by_env: dict, out: Path) -> Path | None:
+    envs = ordered_envs(by_env)
+    if not envs:
+        return None
+    fig, axes = _panels(len(envs))
+    for ax, env in zip(axes[0], envs):
+        for d, style, prefix in ((3, "-", "d=3 "), (2, "--", "d=2 ")):
+            cells = iv_cells(by_env[env], duration=d, distribution="normal")
+            ns = sorted({n for (_, _, n) in cells})
+            if ns:
+                _accuracy_line(ax, ns, [cells[(d, "normal", n)] for n in ns], label_prefix=prefix, style=style,
+                               color_exact="tab:red" if d == 3 else "salmon",
+                               color_valid="tab:blue" if d == 3 else "lightsteelblue")
+        _finish_accuracy(ax, env, "trajectories N")
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("T1: IV identification accuracy vs N (Gaussian confounders)")
+    return _save(fig, out)
+
+
+def plot_iv_durations(by_env: dict, out: Path) -> Path | None:
+    envs = ordered_envs(by_env)
+    if not envs:
+        return None
+    fig, axes = _panels(len(envs))
+    for ax, env in zip(axes[0], envs):
+        cells = iv_cells(by_env[env], distribution="normal", num_trajectories=50)
+        ds = sorted({d for (d, _, _) in cells if d >= 3})
+        if ds:
+            _accuracy_line(ax, ds, [cells[(d, "normal", 50)] for d in ds])
+        _finish_accuracy(ax, env, "confounding duration d")
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("T1: IV identification accuracy vs d (N = 50, Gaussian confounders)")
+    return _save(fig, out)
+
+
+def plot_iv_distributions(by_env: dict, out: Path) -> Path | None:
+    envs = ordered_envs(by_env)
+    if not envs:
+        return None
+    fig, axes = _panels(len(envs), width=4.2)
+    for ax, env in zip(axes[0], envs):
+        cells = iv_cells(by_env[env], duration=3, num_trajectories=50)
+        dists = [d for d in DISTRIBUTION_ORDER if (3, d, 50) in cells]
+        xs = range(len(dists))
+        for offset, key, color, name in ((-0.2, "exact", "tab:red", "exact"), (0.2, "valid", "tab:blue", "valid")):
+            stats = [rate([r[key] for r in cells[(3, d, 50)]]) for d in dists]
+            ax.bar([x + offset for x in xs], [s[0] for s in stats], width=0.4, yerr=[s[1] for s in stats],
+                   color=color, alpha=0.8, capsize=2, label=name)
+        ax.set_xticks(list(xs))
+        ax.set_xticklabels(dists, rotation=45, ha="right", fontsize=7)
+        _finish_accuracy(ax, env, "")
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("T1: IV identification accuracy per confounder distribution (N = 50, d = 3)")
+    return _save(fig, out)
+
+
+def _finish_accuracy(ax, env, xlabel):
+    ax.set_title(env, fontsize=9)
+    ax.set_ylim(-0.03, 1.05)
+    ax.axhline(0.8, color="k", lw=0.6, ls=":")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("accuracy")
+    ax.grid(alpha=0.3)
+
+
+# ----------------------------------------------------------------------------- T2 figures
+def return_key(env: str) -> str:
+    return "J" if env == "Linear" else "J_normalized"
+
+
+def policy_curves(rows: list[dict], setting: str, method: str, metric: str):
+    """``(Ns, means, stds, counts, failures)`` of one method's metric vs N (``status == ok`` rows)."""
+    by_n, failures = defaultdict(list), 0
+    for r in rows:
+        if r["setting"] != setting or r["method"] != method:
+            continue
+        if r.get("status") != "ok":
+            failures += 1
+            continue
+        by_n[r["num_trajectories"]].append(r.get(metric))
+    ns = sorted(by_n)
+    stats = [mean_std(by_n[n]) for n in ns]
+    return ns, [s[0] for s in stats], [s[1] for s in stats], [len(by_n[n]) for n in ns], failures
+
+
+def _band(ax, ns, means, stds, *, color, label, style="-"):
+    ax.plot(ns, means, style, marker="o", ms=3, color=color, label=label)
+    lo = [m - s for m, s in zip(means, stds)]
+    hi = [m + s for m, s in zip(means, stds)]
+    ax.fill_between(ns, lo, hi, color=color, alpha=0.15, lw=0)
+
+
+def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=METHOD_ORDER,
+                compare_setting: str | None = None) -> Path | None:
+    """Two rows (MSE, return) × one column per env; ``compare_setting`` adds its curves dashed."""
+    envs = [e for e in ordered_envs(by_env) if any(r["setting"] == setting for r in by_env[e])]
+    if not envs:
+        return None
+    fig, axes = _panels(len(envs), rows=2, width=3.8, height=3.0)
+    styles = [(setting, "-", "")]
+    if compare_setting:
+        styles.append((compare_setting, "--", " (d=3, 'New')"))
+    for col, env in enumerate(envs):
+        rows = by_env[env]
+        for metric_row, metric in enumerate((mse_key, return_key(env))):
+            ax = axes[metric_row][col]
+            for name, style, suffix in styles:
+                for method in methods:
+                    ns, means, stds, _, failures = policy_curves(rows, name, method, metric)
+                    if not ns:
+                        continue
+                    label = METHOD_LABELS[method] + suffix + (f" ({failures} failed)" if failures else "")
+                    _band(ax, ns, means, stds, color=METHOD_COLORS[method], label=label, style=style)
+            ax.set_xlabel("trajectories N")
+            ax.grid(alpha=0.3)
+            if metric_row == 0:
+                ax.set_title(env, fontsize=9)
+                ax.set_yscale("log")
+                ax.set_ylabel("action MSE vs expert" + (" (confounded rollouts)" if "confounded" in mse_key else ""),
+                              fontsize=8)
+            else:
+                ax.set_ylabel("return J" if metric == "J" else "normalised return J", fontsize=8)
+            ax.legend(fontsize=6)
+    title = {"confounded": "T2: confounded demonstrations (d = 3)",
+             "unconfounded": "T2: unconfounded demonstrations (no confounder)",
+             "tcn2": "Introduction figure: 2-TCN (solid) vs 3-TCN (dashed) demonstrations"}.get(setting, setting)
+    fig.suptitle(title + " — mean ± 1 std over seeds")
+    return _save(fig, out)
+
+
+def _save(fig, out: Path) -> Path:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+# ----------------------------------------------------------------------------- tables
+def iv_table(by_env: dict) -> str:
+    """Markdown: exact / valid accuracy per cell (d, distribution, N), one column pair per env."""
+    envs = ordered_envs(by_env)
+    keys = sorted({(r["duration"], r["distribution"], r["num_trajectories"]) for e in envs for r in by_env[e]},
+                  key=lambda k: (k[0], DISTRIBUTION_ORDER.index(k[1]) if k[1] in DISTRIBUTION_ORDER else 99, k[2]))
+    head = "| d | distribution | N | " + " | ".join(f"{e} exact | {e} valid" for e in envs) + " |"
+    lines = [head, "|" + "---|" * (3 + 2 * len(envs))]
+    for key in keys:
+        cells = []
+        for env in envs:
+            group = iv_cells(by_env[env]).get(key, [])
+            for flag in ("exact", "valid"):
+                p, _, n = rate([r[flag] for r in group])
+                cells.append("–" if n == 0 else f"{p:.0%} ({n})")
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def policy_table(by_env: dict, setting: str, *, mse_key: str) -> str:
+    """Markdown: mean ± std of MSE and return per (env, method, N)."""
+    lines = []
+    for env in ordered_envs(by_env):
+        rows = [r for r in by_env[env] if r["setting"] == setting]
+        if not rows:
+            continue
+        ns = sorted({r["num_trajectories"] for r in rows})
+        jkey = return_key(env)
+        lines += [f"\n**{env}, {setting}** — `{mse_key}` / `{jkey}`, mean ± std over seeds (failed runs)\n",
+                  "| method | " + " | ".join(f"N={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
+        for method in METHOD_ORDER:
+            if not any(r["method"] == method for r in rows):
+                continue
+            cells = []
+            for n in ns:
+                group = [r for r in rows if r["method"] == method and r["num_trajectories"] == n]
+                ok = [r for r in group if r.get("status") == "ok"]
+                m1, s1 = mean_std([r.get(mse_key) for r in ok])
+                m2, s2 = mean_std([r.get(jkey) for r in ok])
+                failed = len(group) - len(ok)
+                cells.append(f"{m1:.3g}±{s1:.2g} / {m2:.3g}±{s2:.2g}" + (f" ({failed})" if failed else ""))
+            lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def wall_times(by_env: dict) -> str:
+    lines = []
+    for env in ordered_envs(by_env):
+        rows = by_env[env]
+        total = sum(r.get("wall_s", 0.0) for r in rows)
+        lines.append(f"- {env}: {len(rows)} cells, {total / 60:.1f} job-minutes (sum of per-cell wall times)")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> list[Path]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", default="outputs/sweeps", help="results_root of the sweeps")
+    parser.add_argument("--profile", default="quick", help="results folder: <profile><tag>")
+    parser.add_argument("--out", default="docs/figures", help="folder of the PNG files")
+    parser.add_argument("--mse-key", default="mse_confounded", choices=["mse_confounded", "mse_clean",
+                        "trajectory_error_confounded", "trajectory_error_clean"],
+                        help="action-error metric of the T2 figures (default: on the demonstrations' states)")
+    parser.add_argument("--tables", default=None, help="also write Markdown tables to this file")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    written = []
+    iv = load_sweep(Path(args.results), "iv", args.profile)
+    policy = load_sweep(Path(args.results), "policy", args.profile)
+    p = args.profile
+    for path in (
+        plot_iv_trajectories(iv, out / f"iv_trajectories_{p}.png"),
+        plot_iv_durations(iv, out / f"iv_durations_{p}.png"),
+        plot_iv_distributions(iv, out / f"iv_distributions_{p}.png"),
+        plot_policy(policy, "confounded", out / f"policy_confounded_{p}.png", mse_key=args.mse_key),
+        plot_policy(policy, "unconfounded", out / f"policy_unconfounded_{p}.png", mse_key=args.mse_key),
+        plot_policy(policy, "tcn2", out / f"policy_intro_{p}.png", mse_key=args.mse_key,
+                    methods=("bc", "doubil", "residuil"), compare_setting="confounded"),
+    ):
+        if path is not None:
+            written.append(path)
+            print(f"wrote {path}")
+    if args.tables:
+        parts = [f"# Sweep tables (profile {p})\n"]
+        if iv:
+            parts += ["## T1: identification accuracy, exact / valid (datasets)\n", iv_table(iv), "",
+                      "Cell wall times:\n", wall_times(iv), ""]
+        for setting in ("confounded", "unconfounded", "tcn2"):
+            table = policy_table(policy, setting, mse_key=args.mse_key)
+            if table:
+                parts += [f"## T2: {setting}\n", table, ""]
+        if policy:
+            parts += ["Cell wall times:\n", wall_times(policy), ""]
+        Path(args.tables).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.tables).write_text("\n".join(parts) + "\n")
+        written.append(Path(args.tables))
+        print(f"wrote {args.tables}")
+    if not written:
+        print(f"no result rows under {args.results}/{{iv,policy}}/{p}", file=sys.stderr)
+    return written
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,187 @@
+"""T2 — policy learning with BC, DoubIL, ResiduIL, C2L and C2L*, as a resumable Hydra multirun.
+
+One Hydra job is one cell ``(env, setting, method, N, seed)``: it loads (or collects once, for
+every ``N`` and method of the sweep) the seed's dataset, takes its first ``N`` trajectories, runs
+Stage I when the method needs the found lag (C2L, C2L*; cached per dataset and ``N``), trains the
+method with ``recipes/utils.py``'s ``train_policy`` (C2L and DoubIL reuse the cell's BC policy,
+cached per dataset, ``N`` and seed) and evaluates it with ``c2l_rl.evaluate_policy`` against the
+clean expert. The JSON row holds the action MSE (clean and confounded rollouts), Swamy et al.'s
+trajectory error, the return ``J`` and the normalised return.
+
+Settings (the ``setting`` group): ``confounded`` (d = 3), ``unconfounded`` (no confounder, i.i.d.
+action noise), ``tcn2`` (d = 2, baselines only: the paper's introduction figure).
+
+Usage (from the repository root)::
+
+    nice -n 5 python recipes/sweep_policy.py -m env=Linear setting=confounded profile=quick
+    for s in confounded unconfounded tcn2; do
+        nice -n 5 python recipes/sweep_policy.py -m env=LunarLanderContinuous setting=$s profile=full; done
+    # one cell
+    python recipes/sweep_policy.py env=Linear method=c2l_star num_trajectories=20 seed=1
+    # on SLURM (hydra-submitit-launcher installed)
+    python recipes/sweep_policy.py -m env=AntBullet setting=confounded profile=full hydra/launcher=submitit_slurm
+
+A re-run skips finished cells; ``python recipes/plot_results.py`` draws the figures.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import hydra
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sweep_utils import (  # noqa: E402
+    absolute,
+    cached,
+    dataset_spec,
+    derived_path,
+    first_trajectories,
+    get_demonstrations,
+    register_config_groups,
+    run_cell,
+    stable_hash,
+)
+from utils import METHODS, linear_gain_error, make_actor, train_policy  # noqa: E402
+
+log = logging.getLogger("sweep_policy")
+
+#: Config keys that are the cell's coordinates.
+CELL_KEYS = ("env", "setting", "method", "num_trajectories", "seed")
+#: Methods that train on the lag Stage I finds (the baselines use lag 1).
+STAGE1_METHODS = ("c2l", "c2l_star")
+#: Methods that roll the BC policy out of the simulator.
+RESAMPLING_METHODS = ("c2l", "doubil")
+#: Evaluation entries kept in the row (the rest of PolicyEvaluation is the cell's own setting).
+EVAL_KEYS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "trajectory_error_confounded",
+             "J", "J_std", "J_expert", "J_random", "J_normalized", "reference")
+
+register_config_groups("policy")
+
+
+def cell_name(cfg) -> str:
+    """The result file's stem: ``confounded_c2l_star_N20_seed1``."""
+    return f"{cfg['setting']}_{cfg['method']}_N{cfg['num_trajectories']}_seed{cfg['seed']}"
+
+
+def stage1_lag(cfg: dict, data, dataset_path: Path, seed: int) -> dict:
+    """Stage I on the cell's ``N`` trajectories, cached next to the dataset."""
+    from c2l_rl import find_valid_iv
+
+    options = {k: cfg[k] for k in ("max_lag", "alpha", "regression", "instrument")}
+    path = derived_path(dataset_path, f"stage1_N{data.shape[0]}_{stable_hash(options, 8)}.json")
+
+    def compute() -> dict:
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="find_valid_iv: every lag")  # recorded as lag=None
+            result = find_valid_iv(data, max_lag=int(cfg["max_lag"]), alpha=cfg["alpha"],
+                                   regression=cfg["regression"], instrument=cfg["instrument"], seed=seed)
+        return {"lag": result.lag, "p_values": result.p_values, "seconds": time.perf_counter() - start}
+
+    return cached(path, compute, save=lambda v, p: p.write_text(json.dumps(v)),
+                  load=lambda p: json.loads(p.read_text()))
+
+
+def bc_policy(cfg: dict, data, dataset_path: Path, seed: int):
+    """The cell's BC policy (the resampling methods' ``pi_1``), cached next to the dataset.
+
+    Training is seeded, so a cached and a freshly trained policy are identical; passing it
+    explicitly to ``train_policy`` keeps the C2L / DoubIL numbers independent of the cache.
+    """
+    options = {k: cfg[k] for k in ("actor", "train")}
+    path = derived_path(dataset_path, f"bc_N{data.shape[0]}_seed{seed}_{stable_hash(options, 8)}.pt")
+    obs_dim, action_dim = data["observation"].shape[-1], data["action"].shape[-1]
+
+    def compute():
+        actor, _ = train_policy("bc", data, lag=None, env_name=cfg["env"], cfg=cfg, seed=seed,
+                                env_kwargs=cfg["env_kwargs"], progress=False)
+        return actor
+
+    def load(p):
+        actor = make_actor(obs_dim, action_dim, cfg["actor"])
+        actor.load_state_dict(torch.load(p, weights_only=True))
+        return actor
+
+    return cached(path, compute, save=lambda a, p: torch.save(a.state_dict(), p), load=load)
+
+
+def _finite_parameters(module: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+
+
+def learn_and_evaluate(cfg: dict) -> dict:
+    """Trains the cell's method and evaluates it; returns the measured entries of its row."""
+    from c2l_rl import evaluate_policy, load_expert
+
+    method = cfg["method"]
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}.")
+    seed = int(cfg["seed"])
+    scale = float(cfg["scale"])
+    spec = dataset_spec(cfg, duration=int(cfg["duration"]), distribution=cfg["distribution"],
+                        scale=scale * float(cfg["confounder_factor"]), seed=seed,
+                        action_noise_scale=scale * float(cfg["action_noise_factor"]))
+    dataset, path, collect_s = get_demonstrations(spec, absolute(cfg["data_root"]), progress=cfg["progress"])
+    data = first_trajectories(dataset, int(cfg["num_trajectories"]))
+    row = {"dataset": spec.key, "collect_s": collect_s, "confounding": spec.confounding,
+           "num_steps": int(data.get(("collector", "mask")).sum())}
+
+    lag = None
+    if method in STAGE1_METHODS:
+        stage1 = stage1_lag(cfg, data, path, seed)
+        lag = stage1["lag"]
+        row.update(stage1_lag=lag, stage1_p_values=stage1["p_values"], stage1_s=stage1["seconds"])
+        if lag is None:
+            log.warning("%s: Stage I rejected every lag 1..%d; no instrument for %s", spec.key, cfg["max_lag"], method)
+            return {**row, "status": "no_instrument", "lag": None}
+    row["lag"] = {"bc": None, "doubil": 1, "residuil": 1}.get(method, lag)
+
+    start = time.perf_counter()
+    pi_1 = bc_policy(cfg, data, path, seed) if method in RESAMPLING_METHODS or method == "bc" else None
+    if method == "bc":
+        actor = pi_1
+    else:
+        actor, _ = train_policy(method, data, lag=lag, env_name=cfg["env"], cfg=cfg, seed=seed,
+                                env_kwargs=cfg["env_kwargs"], bc_policy=pi_1, progress=False)
+    row["train_s"] = time.perf_counter() - start
+    if not _finite_parameters(actor):
+        log.warning("%s N=%d seed=%d: training diverged (non-finite parameters)", method, data.shape[0], seed)
+        return {**row, "status": "diverged"}
+
+    expert = load_expert(cfg["env"], **cfg["env_kwargs"])
+    if cfg["env"] == "Linear":
+        row["gain_error"] = linear_gain_error(actor, expert.module.gain)
+    start = time.perf_counter()
+    try:
+        result = evaluate_policy(actor, cfg["env"], expert=expert, episodes=int(cfg["eval_episodes"]),
+                                 seed=int(cfg["eval_seed"]), confounding=spec.confounding,
+                                 env_kwargs=cfg["env_kwargs"], max_steps=int(cfg["max_steps"]))
+    except ValueError as err:  # e.g. the Linear env refusing a non-finite action of a blown-up policy
+        if "non-finite" not in str(err):
+            raise
+        log.warning("%s N=%d seed=%d: evaluation failed (%s)", method, data.shape[0], seed, err)
+        return {**row, "status": "diverged"}
+    row["eval_s"] = time.perf_counter() - start
+    metrics = {k: v for k, v in result.as_dict().items() if k in EVAL_KEYS}
+    status = "ok" if all(math.isfinite(v) for v in metrics.values() if isinstance(v, float)) else "diverged"
+    log.info("%s %s N=%d seed=%d: MSE %.4g (confounded %s), J_norm %.3f [%s]", cfg["env"], method,
+             data.shape[0], seed, metrics["mse_clean"], metrics["mse_confounded"], metrics["J_normalized"], status)
+    return {**row, **metrics, "status": status}
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="sweep_policy")
+def main(cfg) -> dict:
+    cell = {k: cfg[k] for k in CELL_KEYS}
+    return run_cell(cfg, sweep="policy", cell=cell, cell_keys=CELL_KEYS, name=cell_name(cfg),
+                    compute=learn_and_evaluate)
+
+
+if __name__ == "__main__":
+    main()
