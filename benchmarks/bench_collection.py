@@ -40,10 +40,20 @@ FRAMES_PER_BATCH = 200
 
 
 # ------------------------------------------------------------------ baselines
-def gym_loop(env_name: str, frames: int, clock) -> float:
-    """(i): steps/s of a plain gymnasium loop with random actions."""
+class Clock:
+    """CPU and wall time together."""
+
+    def __init__(self):
+        self.cpu, self.wall = time.process_time(), time.perf_counter()
+
+    def rates(self, steps: int) -> tuple[float, float]:
+        return steps / (time.process_time() - self.cpu), steps / (time.perf_counter() - self.wall)
+
+
+def gym_loop(env_name: str, frames: int) -> tuple[float, float]:
+    """(i): steps/s (CPU, wall) of a plain gymnasium loop with random actions."""
     if env_name == "Linear":
-        return numpy_linear_loop(frames, clock)
+        return numpy_linear_loop(frames)
     env = make_gym(env_name)
     env.reset(seed=0)
     env.action_space.seed(0)
@@ -51,17 +61,17 @@ def gym_loop(env_name: str, frames: int, clock) -> float:
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         if term or trunc:
             env.reset()
-    start = clock()
+    clock = Clock()
     for _ in range(frames):
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         if term or trunc:
             env.reset()
-    elapsed = clock() - start
+    rates = clock.rates(frames)
     env.close()
-    return frames / elapsed
+    return rates
 
 
-def numpy_linear_loop(frames: int, clock) -> float:
+def numpy_linear_loop(frames: int) -> tuple[float, float]:
     """The Linear env's dynamics (with its per-step keyed state noise) as a bare numpy loop."""
     from c2l_rl.envs.linear import LinearSystemEnv
     from c2l_rl.noise import sample_noise
@@ -70,7 +80,7 @@ def numpy_linear_loop(frames: int, clock) -> float:
     A, B, Q, R = ref.A, ref.B, ref.Q, ref.R
     rng = np.random.default_rng(0)
     s, episode, step = rng.standard_normal(ref.state_dim), 0, 0
-    start = clock()
+    clock = Clock()
     for _ in range(frames):
         a = rng.standard_normal(ref.action_dim)
         _cost = s @ Q @ s + a @ R @ a
@@ -79,7 +89,7 @@ def numpy_linear_loop(frames: int, clock) -> float:
         step += 1
         if step == 200:
             s, episode, step = rng.standard_normal(ref.state_dim), episode + 1, 0
-    return frames / (clock() - start)
+    return clock.rates(frames)
 
 
 def make_gym(env_name: str):
@@ -116,19 +126,19 @@ def random_policy(env):
     return RandomPolicy(env.full_action_spec)
 
 
-def collector_rate(env, frames: int, clock) -> float:
+def collector_rate(env, frames: int) -> tuple[float, float]:
     from torchrl.collectors import Collector
 
     collector = Collector(env, random_policy(env), frames_per_batch=FRAMES_PER_BATCH,
                           total_frames=frames + FRAMES_PER_BATCH, auto_register_policy_transforms=False)
     batches = iter(collector)
     next(batches)  # warm-up
-    start, seen = clock(), 0
+    clock, seen = Clock(), 0
     for batch in batches:
         seen += batch.numel()
-    elapsed = clock() - start
+    rates = clock.rates(seen)
     collector.shutdown()
-    return seen / elapsed
+    return rates
 
 
 def confounded(env_name: str, seed: int = 0):
@@ -153,7 +163,7 @@ def parallel_rate(env_name: str, frames: int) -> float:
     env = TransformedEnv(batched, ConfoundingNoise(**CONFOUNDING, seed=0))
     env.set_seed(0)
     try:
-        return collector_rate(env, frames, time.perf_counter)
+        return collector_rate(env, frames)[1]
     finally:
         if not batched.is_closed:
             batched.close()
@@ -180,17 +190,18 @@ def multisync_rate(env_name: str, frames: int) -> float:
 def measure(env_name: str, frames: int, repeats: int, batched: bool) -> dict[str, dict[str, float]]:
     """{config: {"cpu": steps/s, "wall": steps/s}}, best of ``repeats`` interleaved runs."""
     cases = {
-        "(i) gym loop": lambda clock: gym_loop(env_name, frames, clock),
-        "(ii) torchrl": lambda clock: collector_rate(torchrl_baseline(env_name), frames, clock),
-        "(ii+) make_env": lambda clock: collector_rate(make_env(env_name, seed=0), frames, clock),
-        "(iii) confounded": lambda clock: collector_rate(confounded(env_name), frames, clock),
-        "(iii') own layer": lambda clock: collector_rate(confounded_own_layer(env_name), frames, clock),
+        "(i) gym loop": lambda: gym_loop(env_name, frames),
+        "(ii) torchrl": lambda: collector_rate(torchrl_baseline(env_name), frames),
+        "(ii+) make_env": lambda: collector_rate(make_env(env_name, seed=0), frames),
+        "(iii) confounded": lambda: collector_rate(confounded(env_name), frames),
+        "(iii') own layer": lambda: collector_rate(confounded_own_layer(env_name), frames),
     }
     results = {name: {"cpu": 0.0, "wall": 0.0} for name in cases}
     for _ in range(repeats):
         for name, run in cases.items():
-            for clock_name, clock in (("cpu", time.process_time), ("wall", time.perf_counter)):
-                results[name][clock_name] = max(results[name][clock_name], run(clock))
+            cpu, wall = run()
+            results[name]["cpu"] = max(results[name]["cpu"], cpu)
+            results[name]["wall"] = max(results[name]["wall"], wall)
     if batched:
         results["ParallelEnv x2"] = {"cpu": math.nan, "wall": max(parallel_rate(env_name, frames)
                                                                   for _ in range(repeats))}

@@ -7,15 +7,17 @@ Three modes (all seeded, single-threaded per worker):
   growth exponent of time in ``n``. Goal: 50k pairs in under 1 s.
 * ``accuracy``: the grid of the requirement: the Linear env (LQR expert) with
   ``ConfoundingNoise`` for every ``d`` in 2..7 and non-Gaussian distribution, ``--datasets``
-  seeded datasets of ``--num-trajectories`` trajectories of length ``--max-steps`` collected with
-  ``c2l_rl.collect_demonstrations``; prints the *exact* (lag == d - 1) and *valid* (lag >= d - 1) rates.
+  seeded datasets of ``--num-trajectories`` trajectories collected with
+  ``c2l_rl.collect_demonstrations``; Stage I runs on the first ``T`` steps of each trajectory
+  for every ``T`` in ``--lengths`` (one collection per seed); prints the *exact*
+  (lag == d - 1) and *valid* (lag >= d - 1) rates per ``T``.
 * ``calibration``: type-I error at known-valid lags (k = d - 1, d, d + 1 tested on their own),
   for each null (block vs i.i.d.) and test component.
 
 Usage::
 
     python benchmarks/bench_stage1.py timing
-    python benchmarks/bench_stage1.py accuracy --max-steps 1000 --workers 2
+    python benchmarks/bench_stage1.py accuracy --lengths 400 600 800 1000 --workers 2
     python benchmarks/bench_stage1.py calibration --datasets 40
 """
 from __future__ import annotations
@@ -86,11 +88,25 @@ def synthetic_tcn(n_pairs: int, *, state_dim: int, action_dim: int, duration: in
 
 
 # ------------------------------------------------------------------------------------ timing
+def reference_seconds(repeats: int = 20) -> float:
+    """A fixed workload timed in the same run: 50k x 36 float64 Gram (f64 BLAS) + 50k x 132 float32 Gram."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(50_000, 36, dtype=torch.float64, generator=g)
+    b = torch.randn(50_000, 132, generator=g)
+    a.T @ a
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a.T @ a
+        b.T @ b
+    return (time.perf_counter() - t0) / repeats
+
+
 def run_timing(args):
     from c2l_rl.stats.ab_criterion import find_valid_iv
 
     _one_thread()
     sizes = [int(s) for s in args.sizes]
+    ref_before = reference_seconds()
     rows = []
     for n in sizes:
         data = synthetic_tcn(n, state_dim=args.state_dim, action_dim=args.action_dim, seed=0)
@@ -103,31 +119,40 @@ def run_timing(args):
         rows.append((n, result.num_pairs[0], min(times), float(np.median(times))))
         print(f"n={n:>7}  pairs(lag 1)={result.num_pairs[0]:>7}  best {min(times):7.3f} s  median {np.median(times):7.3f} s",
               flush=True)
+    ref = (ref_before + reference_seconds()) / 2
     ns = np.array([r[1] for r in rows], dtype=float)
     ts = np.array([r[2] for r in rows])
-    slope = np.polyfit(np.log(ns), np.log(ts), 1)[0]
-    print(f"\nfind_valid_iv, max_lag={args.max_lag}, state_dim={args.state_dim}, action_dim={args.action_dim}, 1 thread")
-    print(f"{'pairs':>8} {'best s':>8} {'s per 10k pairs':>16}")
+    big = ns >= 10_000
+    slope = np.polyfit(np.log(ns[big]), np.log(ts[big]), 1)[0] if big.sum() >= 2 else float("nan")
+    print(f"\nfind_valid_iv, max_lag={args.max_lag}, state_dim={args.state_dim}, action_dim={args.action_dim}, "
+          f"linear 2SLS, HSIC + moment test, 1 thread")
+    print(f"reference workload (fixed BLAS job, same run): {ref * 1e3:.1f} ms")
+    print(f"{'pairs':>8} {'best s':>8} {'s / 10k pairs':>14} {'x reference':>12}")
     for n, pairs, best, _ in rows:
-        print(f"{pairs:>8} {best:>8.3f} {best / pairs * 1e4:>16.4f}")
-    print(f"time ~ n^{slope:.2f} over {int(ns[0])}..{int(ns[-1])} pairs")
+        print(f"{pairs:>8} {best:>8.3f} {best / pairs * 1e4:>14.4f} {best / ref:>12.1f}")
+    print(f"time ~ n^{slope:.2f} for n >= 10k")
 
 
 # ------------------------------------------------------------------------------------ accuracy
 def _accuracy_job(job):
+    """One seeded dataset of ``max(lengths)`` steps; Stage I on its first ``T`` steps for every ``T``."""
     duration, distribution, seed, args = job
     _one_thread()
     import warnings
 
     from c2l_rl.stats.ab_criterion import find_valid_iv
 
+    lengths = sorted(int(t) for t in args.lengths)
     data = linear_env_dataset(duration, distribution, num_trajectories=args.num_trajectories,
-                              max_steps=args.max_steps, seed=seed, scale=args.scale)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        result = find_valid_iv(data, max_lag=args.max_lag, seed=seed, instrument=args.instrument,
-                               regression=args.regression, test=args.test)
-    return duration, distribution, seed, result.lag, result.p_values
+                              max_steps=lengths[-1], seed=seed, scale=args.scale)
+    out = []
+    for T in lengths:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result = find_valid_iv(data[:, :T].clone(), max_lag=args.max_lag, seed=seed, instrument=args.instrument,
+                                   regression=args.regression, test=args.test)
+        out.append((T, duration, distribution, seed, result.lag, result.p_values))
+    return out
 
 
 def _pool_map(fn, jobs, workers):
@@ -143,29 +168,30 @@ def run_accuracy(args):
     jobs = [(d, dist, 1000 * d + s, args) for d, dist in itertools.product(durations, distributions)
             for s in range(args.datasets)]
     t0 = time.time()
-    out = _pool_map(_accuracy_job, jobs, args.workers)
-    exact, valid, worst = {}, {}, {}
-    for d, dist, seed, lag, p in out:
-        exact.setdefault((d, dist), []).append(lag == d - 1)
-        valid.setdefault((d, dist), []).append(lag is not None and lag >= d - 1)
-        if d > 2:  # weakest invalid lag evidence: the largest p-value below the valid lag
-            worst.setdefault((d, dist), []).append(max(p[: d - 2]))
-    print(f"\nStage I accuracy: Linear env (LQR expert), {args.num_trajectories} trajectories x {args.max_steps} steps, "
-          f"confounding {dict(GRID_CONFOUNDING, scale=args.scale or GRID_CONFOUNDING['scale'])}, "
-          f"instrument={args.instrument}, regression={args.regression}, test={args.test}, "
+    rows = [r for chunk in _pool_map(_accuracy_job, jobs, args.workers) for r in chunk]
+    print(f"\nStage I accuracy: Linear env (LQR expert, {GRID_ENV}), {args.num_trajectories} trajectories, "
+          f"ConfoundingNoise {dict(GRID_CONFOUNDING, scale=args.scale or GRID_CONFOUNDING['scale'])}, "
+          f"instrument={args.instrument}, regression={args.regression}, test={args.test}, max_lag={args.max_lag}, "
           f"{args.datasets} datasets per cell, default alpha; {time.time() - t0:.0f} s")
-    print("exact rate (lag == d-1) / valid rate (lag >= d-1)")
-    print(f"{'d':>3} " + " ".join(f"{dist:>13}" for dist in distributions))
-    for d in durations:
-        cells = [f"{np.mean(exact[d, dist]):.2f}/{np.mean(valid[d, dist]):.2f}" for dist in distributions]
-        print(f"{d:>3} " + " ".join(f"{c:>13}" for c in cells))
-    all_exact = np.concatenate([np.array(v, dtype=float) for v in exact.values()])
-    print(f"overall exact {all_exact.mean():.3f}; min cell exact "
-          f"{min(np.mean(v) for v in exact.values()):.2f}")
-    if worst:
-        print("median over datasets of the largest p-value at an invalid lag:")
-        for d in durations[1:] if durations[0] == 2 else durations:
-            if (d, distributions[0]) in worst:
+    for T in sorted({r[0] for r in rows}):
+        exact, valid, worst = {}, {}, {}
+        for _, d, dist, seed, lag, p in (r for r in rows if r[0] == T):
+            exact.setdefault((d, dist), []).append(lag == d - 1)
+            valid.setdefault((d, dist), []).append(lag is not None and lag >= d - 1)
+            if d > 2:  # the weakest evidence against an invalid lag: its largest p-value
+                worst.setdefault((d, dist), []).append(max(p[: d - 2]))
+        print(f"\nT = {T} steps per trajectory: exact rate (lag == d-1) / valid rate (lag >= d-1)")
+        print(f"{'d':>3} " + " ".join(f"{dist:>13}" for dist in distributions))
+        for d in durations:
+            cells = [f"{np.mean(exact[d, dist]):.2f}/{np.mean(valid[d, dist]):.2f}" for dist in distributions]
+            print(f"{d:>3} " + " ".join(f"{c:>13}" for c in cells))
+        all_exact = np.concatenate([np.array(v, dtype=float) for v in exact.values()])
+        min_cell = min(np.mean(v) for v in exact.values())
+        print(f"overall exact {all_exact.mean():.3f}; worst cell exact {min_cell:.2f}; "
+              f"requirement (every cell >= 0.95) {'MET' if min_cell >= 0.95 else 'not met'}")
+        if worst:
+            print("median over datasets of the largest p-value at an invalid lag:")
+            for d in sorted({k[0] for k in worst}):
                 print(f"{d:>3} " + " ".join(f"{np.median(worst[d, dist]):>13.2e}" for dist in distributions))
 
 
@@ -220,10 +246,12 @@ def main(argv=None):
     parser.add_argument("--datasets", type=int, default=20)
     parser.add_argument("--num-trajectories", type=int, default=20)
     parser.add_argument("--max-steps", type=int, default=1000)
+    parser.add_argument("--lengths", nargs="+", default=[400, 600, 800, 1000],
+                        help="accuracy: trajectory lengths T evaluated (prefixes of one dataset per seed)")
     parser.add_argument("--scale", type=float, default=None)
     parser.add_argument("--instrument", default="state_action")
     parser.add_argument("--regression", default="linear")
-    parser.add_argument("--test", default="combined")
+    parser.add_argument("--test", default="auto")
     parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args(argv)
     if args.mode == "timing":

@@ -139,8 +139,8 @@ def evaluate_policy(
     clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
     try:
         expert_runs = _episodes(clean_env, expert, episodes, seed, max_steps)
+        mse_clean, traj_clean = _action_errors(policy, expert, expert_runs)  # also checks the policy's output
         policy_runs = _episodes(clean_env, policy, episodes, seed, max_steps)
-        mse_clean, traj_clean = _action_errors(policy, expert, expert_runs)
         J_expert, J_random, reference = _references(env_name, env_kwargs, max_steps, clean_env, expert_runs,
                                                     episodes, seed)
     finally:

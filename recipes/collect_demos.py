@@ -51,6 +51,7 @@ def confounding_from_config(cfg: dict) -> ConfoundingNoise:
         weights=cfg["weights"],
         action_noise_scale=cfg["action_noise_scale"],
         shared=cfg["shared"],
+        seed=cfg["seed"],
     )
 
 

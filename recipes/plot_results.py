@@ -103,7 +103,7 @@ def iv_cells(rows: list[dict], *, duration=None, distribution=None, num_trajecto
 
 # ----------------------------------------------------------------------------- T1 figures
 def _panels(n: int, *, rows: int = 1, width: float = 3.6, height: float = 3.0):
-    fig, axes = plt.subplots(rows, n, figsize=(width * n, height * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, n, figsize=(max(width * n, 6.0), height * rows), squeeze=False)
     return fig, axes
 
 
@@ -131,7 +131,7 @@ def plot_iv_trajectories(by_env: dict, out: Path) -> Path | None:
                                color_valid="tab:blue" if d == 3 else "lightsteelblue")
         _finish_accuracy(ax, env, "trajectories N")
     axes[0][0].legend(fontsize=7, loc="lower right")
-    fig.suptitle("T1: IV identification accuracy vs N (Gaussian confounders)")
+    fig.suptitle("T1: IV identification accuracy vs N (Gaussian confounders)", fontsize=10)
     return _save(fig, out)
 
 
@@ -147,7 +147,7 @@ def plot_iv_durations(by_env: dict, out: Path) -> Path | None:
             _accuracy_line(ax, ds, [cells[(d, "normal", 50)] for d in ds])
         _finish_accuracy(ax, env, "confounding duration d")
     axes[0][0].legend(fontsize=7, loc="lower right")
-    fig.suptitle("T1: IV identification accuracy vs d (N = 50, Gaussian confounders)")
+    fig.suptitle("T1: IV identification accuracy vs d (N = 50, Gaussian confounders)", fontsize=10)
     return _save(fig, out)
 
 
@@ -168,7 +168,7 @@ def plot_iv_distributions(by_env: dict, out: Path) -> Path | None:
         ax.set_xticklabels(dists, rotation=45, ha="right", fontsize=7)
         _finish_accuracy(ax, env, "")
     axes[0][0].legend(fontsize=7, loc="lower right")
-    fig.suptitle("T1: IV identification accuracy per confounder distribution (N = 50, d = 3)")
+    fig.suptitle("T1: IV identification accuracy per confounder distribution (N = 50, d = 3)", fontsize=10)
     return _save(fig, out)
 
 
@@ -242,7 +242,7 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
     title = {"confounded": "T2: confounded demonstrations (d = 3)",
              "unconfounded": "T2: unconfounded demonstrations (no confounder)",
              "tcn2": "Introduction figure: 2-TCN (solid) vs 3-TCN (dashed) demonstrations"}.get(setting, setting)
-    fig.suptitle(title + " — mean ± 1 std over seeds")
+    fig.suptitle(title + " — mean ± 1 std over seeds", fontsize=10)
     return _save(fig, out)
 
 

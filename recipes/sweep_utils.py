@@ -46,6 +46,9 @@ RECIPES_DIR = Path(__file__).resolve().parent
 CONFIG_DIR = RECIPES_DIR / "config"
 SWEEP_CONFIG_DIR = CONFIG_DIR / "sweep"
 
+#: Parallel jobs of the local launcher (``hydra/launcher=joblib_local``); 2 cores are shared here.
+LOCAL_JOBS = 2
+
 #: Config keys that only change how a sweep runs, never its numbers (excluded from settings hashes).
 EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "profile_name", "tag")
 
@@ -58,7 +61,9 @@ def register_config_groups(sweep: str) -> list[str]:
     become groups ``env`` and ``<group>``. The files live next to the other recipes' configs;
     storing them in Hydra's ConfigStore (package ``_global_``) lets the command line say
     ``profile=full env=LunarLanderContinuous`` instead of ``sweep/iv/profile@_global_=full``,
-    wherever the script is started from.
+    wherever the script is started from. Also registers ``hydra/launcher=joblib_local``: the
+    joblib launcher with ``n_jobs=2`` and joblib's progress lines (the sweeps' default launcher;
+    ``hydra/launcher=submitit_slurm`` or ``ray`` replace it unchanged on clusters).
 
     Returns:
         the registered ``group/option`` names.
@@ -77,6 +82,13 @@ def register_config_groups(sweep: str) -> list[str]:
             node = OmegaConf.load(option)
             store.store(group=group_dir.name, name=option.stem, node=node, package="_global_")
             names.append(f"{group_dir.name}/{option.stem}")
+    try:  # the local launcher: joblib, two jobs at a time, progress lines
+        from hydra_plugins.hydra_joblib_launcher.config import JobLibLauncherConf
+    except ImportError:  # plugin missing: pass another hydra/launcher on the command line
+        return names
+    store.store(group="hydra/launcher", name="joblib_local", provider="c2l_rl",
+                node=JobLibLauncherConf(n_jobs=LOCAL_JOBS, verbose=10))
+    names.append("hydra/launcher/joblib_local")
     return names
 
 
@@ -369,11 +381,32 @@ def run_cell(cfg, *, sweep: str, cell: dict, cell_keys: tuple[str, ...], name: s
         "wall_s": time.perf_counter() - start,
         "settings_hash": settings_hash,
         "settings": settings,
+        "code": code_version(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     write_json_atomic(path, row)
     log.info("[done] %s %s in %.1f s -> %s", sweep, name, row["wall_s"], path)
     return row
+
+
+def code_version() -> str:
+    """``c2l_rl`` version and git commit of the checkout (``+dirty`` with uncommitted changes).
+
+    Recorded in every row for provenance, not hashed: a library change does not invalidate
+    finished cells by itself; re-run into a new ``tag`` (or delete the results) after one.
+    """
+    import subprocess
+
+    import c2l_rl
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=RECIPES_DIR, capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=RECIPES_DIR,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", ""
+    return f"c2l_rl {c2l_rl.__version__}" + (f" @ {commit}{'+dirty' if dirty else ''}" if commit else "")
 
 
 def load_rows(root: Path) -> list[dict]:

@@ -309,18 +309,25 @@ def collect_demonstrations(
 
 
 def _collect_until(collector, num_trajectories: int, *, progress: bool) -> list[TensorDictBase]:
-    from tqdm import tqdm
+    bar = None
+    if progress:
+        from tqdm import tqdm  # an optional dependency (the recipes' extra)
 
+        bar = tqdm(total=num_trajectories, desc="trajectories", unit="traj")
     batches, completed = [], 0
-    with tqdm(total=num_trajectories, desc="trajectories", unit="traj", disable=not progress) as bar:
+    try:
         for batch in collector:
             batch = batch.reshape(-1, batch.shape[-1])  # [envs, time], whatever the env batch shape
             batches.append(batch.clone())
             done = int(batch["next", "done"].sum())
-            bar.update(min(done, num_trajectories - completed))
+            if bar is not None:
+                bar.update(min(done, num_trajectories - completed))
             completed += done
             if completed >= num_trajectories:
                 break
+    finally:
+        if bar is not None:
+            bar.close()
     return batches
 
 

@@ -52,6 +52,11 @@ def resample_from_iv(
 
     If a rollout terminates before ``lag`` steps, the terminal observation is kept.
 
+    Cost: one restore and ``lag`` env steps per rollout. Measured (one thread, shared CPU):
+    ~15-27k restores/s on ``make_env("Linear", batch_size=[1024])`` (its per-step noise draw
+    dominates), ~100 restores/s on LunarLander (a ``SerialEnv`` does not help in one process;
+    a ``ParallelEnv`` spreads the restores over cores).
+
     Args:
         env: the simulator, restorable with ``env.reset(td, set_state=True)`` (every
             :func:`c2l_rl.make_env` env, also inside ``SerialEnv``/``ParallelEnv``): an env
@@ -119,13 +124,14 @@ def resample_from_iv(
         raise ValueError(f"noise_seed_index={noise_seed_index} is outside sim_state's {sim_state.shape[-1]} entries.")
     obs = data.get(observation_key, default=None)
     if obs is None or obs.ndim != 3:
-        raise ValueError(f"data needs a [N, T, ds] {observation_key!r} entry, got {None if obs is None else tuple(obs.shape)}.")
+        got = None if obs is None else tuple(obs.shape)
+        raise ValueError(f"data needs a [N, T, ds] {observation_key!r} entry, got {got}.")
 
     valid = usable_iv_steps(data, lag)
     idx_n, idx_t = valid.nonzero(as_tuple=True)
     if idx_n.numel() == 0:
         raise ValueError(f"No usable step for lag={lag}: every real step has t < {lag}.")
-    sources = sim_state[idx_n, idx_t - lag].to(torch.float64)  # [V, dsim]
+    sources = sim_state.cpu()[idx_n, idx_t - lag].to(torch.float64)  # [V, dsim]
     if not bool(torch.isfinite(sources).all()):
         raise ValueError("sim_state has NaN or inf entries at the instrument steps.")
     starts = sources.repeat_interleave(num_samples, dim=0)  # [V * S, dsim], sample-major per step
@@ -147,7 +153,7 @@ def resample_from_iv(
         if own_env:
             env.close()
     out = torch.zeros(n_traj, horizon, num_samples, obs.shape[-1], dtype=obs.dtype, device=obs.device)
-    out[idx_n, idx_t] = states.to(obs.dtype).reshape(idx_n.numel(), num_samples, -1)
+    out[idx_n, idx_t] = states.to(device=obs.device, dtype=obs.dtype).reshape(idx_n.numel(), num_samples, -1)
     data.set(out_key, out)
     return data
 
@@ -170,16 +176,16 @@ def usable_iv_steps(data: TensorDictBase, lag: int) -> torch.Tensor:
     mask = data.get(("collector", "mask"), default=None)
     if mask is None:
         mask = torch.ones(n_traj, horizon, dtype=torch.bool)
-    mask = mask.reshape(n_traj, horizon).bool()
+    mask = mask.reshape(n_traj, horizon).bool().cpu()
     shifted = torch.zeros_like(mask)
     shifted[:, lag:] = mask[:, :-lag]
     derived = mask & shifted & (t_index >= lag)
     iv_mask = data.get("iv_mask", default=None)
     if iv_mask is not None:
-        iv_mask = iv_mask.reshape(n_traj, horizon).bool()
+        iv_mask = iv_mask.reshape(n_traj, horizon).bool().cpu()
         iv_lag = data.get("iv_lag", default=None)
         if iv_lag is not None:
-            lags = torch.unique(iv_lag.reshape(n_traj, horizon)[iv_mask])
+            lags = torch.unique(iv_lag.reshape(n_traj, horizon).cpu()[iv_mask])
             if lags.numel() and lags.tolist() != [lag]:
                 raise ValueError(
                     f"data was annotated with iv_lag {lags.tolist()} but lag={lag} was requested; "
@@ -194,7 +200,7 @@ def usable_iv_steps(data: TensorDictBase, lag: int) -> torch.Tensor:
         valid = derived
     traj_ids = data.get(("collector", "traj_ids"), default=None)
     if traj_ids is not None:
-        traj_ids = traj_ids.reshape(n_traj, horizon)
+        traj_ids = traj_ids.reshape(n_traj, horizon).cpu()
         same = torch.zeros_like(valid)
         same[:, lag:] = traj_ids[:, lag:] == traj_ids[:, :-lag]
         if bool((valid & ~same).any()):
@@ -228,7 +234,7 @@ def _rollouts(env, policy, starts, lag, deterministic, observation_key) -> torch
                 block = block[0]
             td = env.reset(TensorDict(sim_state=block, batch_size=env.batch_size), set_state=True)
             final = td.get(observation_key).clone()
-            ended = torch.zeros(env.batch_size, dtype=torch.bool)
+            ended = torch.zeros(env.batch_size, dtype=torch.bool, device=final.device)
             for _ in range(lag):
                 td = policy(td)
                 if isinstance(action_spec, Bounded):
@@ -236,11 +242,11 @@ def _rollouts(env, policy, starts, lag, deterministic, observation_key) -> torch
                 td = env.step(td)
                 nxt = td.get(("next", observation_key))
                 final = torch.where(ended.unsqueeze(-1), final, nxt)
-                ended = ended | td.get(("next", "done")).reshape(env.batch_size)
+                ended = ended | td.get(("next", "done")).reshape(env.batch_size).to(ended.device)
                 td = step_mdp(td)
             if env.batch_dims == 0:
                 final = final.unsqueeze(0)
-            results.append(final[:n_real])
+            results.append(final[:n_real].cpu())
     return torch.cat(results)
 
 

@@ -12,6 +12,7 @@ valid instrument (Stage I) this is C2L*; with ``k = 1`` it is ResiduIL.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -157,10 +158,6 @@ class MinimaxIVLoss(LossModule):
         keys = self.tensor_keys
         return [keys.observation, keys.action, keys.iv_observation, keys.iv_mask, keys.mask]
 
-    @in_keys.setter
-    def in_keys(self, values):  # LossModule's constructor assigns it
-        pass
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes both players' losses on a batch (``[N, T]`` or flat).
@@ -223,7 +220,7 @@ class MinimaxIVLoss(LossModule):
 
 
 def _check_coeff(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and value >= 0 and value == value and value != float("inf")):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
 
 

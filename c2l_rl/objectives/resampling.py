@@ -49,6 +49,16 @@ class ResamplingIVLoss(LossModule):
     Means run over the valid steps (``iv_mask`` and ``("collector", "mask")``), the samples
     and the action dimensions.
 
+    What the rollouts must get right: the IV restriction holds for ``s~_t`` only if their law
+    given ``s_{t-k}`` is the demonstrations' ``P(s_t | s_{t-k})``. One step of the BC policy
+    (``k = 1``, DoubIL) reproduces its conditional mean exactly in linear systems, since BC
+    estimates ``E[a_{t-1} | s_{t-1}]``. For ``k >= 2`` (C2L) the later rollout actions
+    ``pi_1(s~)`` miss the part of the demonstrated actions that the persisting confounders
+    explain from ``s_{t-k}``, which leaves a bias that depends on the system: on the ``Linear``
+    env it ranges from about 0.07x BC's error (``system_seed=1``) to 0.35-0.8x
+    (``system_seed=0``, depending on the confounder weights), where the minimax estimate
+    (:class:`~c2l_rl.MinimaxIVLoss`, C2L*) has none (see ``tests/objectives/test_ground_truth.py``).
+
     Args:
         actor: the policy: a TensorDict module with one input key and its prediction at
             ``"action"`` (or its only output key), or a plain ``nn.Module``.
@@ -116,10 +126,6 @@ class ResamplingIVLoss(LossModule):
         keys = self.tensor_keys
         return [keys.action, keys.resampled_observation, keys.iv_mask, keys.mask]
 
-    @in_keys.setter
-    def in_keys(self, values):  # LossModule's constructor assigns it
-        pass
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes the actor's loss on a batch (``[N, T]`` or flat).
@@ -148,7 +154,9 @@ class ResamplingIVLoss(LossModule):
                 f"The double-sample estimator needs at least 2 resampled states per step, got S={num_samples}. "
                 "Call resample_from_iv(..., num_samples=2) (or more), or use double_sample=False."
             )
-        resampled = torch.where(valid[..., None, None], resampled, torch.zeros((), dtype=resampled.dtype))
+        resampled = torch.where(
+            valid[..., None, None], resampled, torch.zeros((), dtype=resampled.dtype, device=resampled.device)
+        )
 
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             pred = call_network(self.actor_network, resampled, self._actor_out_key)

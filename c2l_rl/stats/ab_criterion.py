@@ -19,10 +19,13 @@ What is tested (choices that decide calibration and power; measured in
   invalid lags detectable through second moments (a Sargan-Hansen over-identification
   test), even when every noise is Gaussian, where the paper's single-state criterion is
   provably blind (its Lemma 1; see ``tests/stats/test_ab_criterion.py``).
-* **The independence test** (``test="combined"``): an HSIC test of ``R`` against ``z``
-  (Nyström features from :class:`c2l_rl.stats.hsic.KernelFeatureMap`) and, when the
-  regression is over-identified, the over-identification (moment) test of
-  ``E[z R] = 0``; their Bonferroni combination ``min(1, 2 min(p_hsic, p_moment))``.
+* **The independence test** (``test="combined"``, the default with the linear regression): an
+  HSIC test of ``R`` against ``z`` (Nyström features from
+  :class:`c2l_rl.stats.hsic.KernelFeatureMap`) and, when the regression is over-identified,
+  the over-identification (moment) test of ``E[z R] = 0``; their Bonferroni combination
+  ``min(1, 2 min(p_hsic, p_moment))``. With ``regression="nonlinear"`` only HSIC runs by
+  default: the moment test assumes a correctly specified ``l`` and a sieve's approximation
+  error is enough to make it reject every lag.
 * **A null for serially dependent pairs.** Consecutive pairs of one trajectory are not
   independent (``R_t`` is a moving average of confounders, ``z_t`` an autoregression), and
   the i.i.d. HSIC null then rejects valid lags far too often (measured: 41% of the time at
@@ -85,8 +88,8 @@ __all__ = ["DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "LagTest",
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
 INSTRUMENTS = ("state_action", "state")
-#: Accepted ``test`` values.
-TESTS = ("combined", "hsic", "moment")
+#: Accepted ``test`` values (``"auto"``: ``"combined"`` for a linear regression, ``"hsic"`` otherwise).
+TESTS = ("auto", "combined", "hsic", "moment")
 #: HSIC options and their defaults (``hsic=`` overrides any of them).
 HSIC_DEFAULTS = {
     "method": "nystrom",  # feature map: "nystrom" or "rff"
@@ -142,7 +145,7 @@ class IVSearchResult:
         tests: one :class:`LagTest` per tested lag, in order.
         regression: ``"linear"``, ``"nonlinear"`` or the repr of the regression template.
         instrument: ``"state_action"`` or ``"state"``.
-        test: ``"combined"``, ``"hsic"`` or ``"moment"``.
+        test: the test that ran: ``"combined"``, ``"hsic"`` or ``"moment"``.
         block_length: pairs per block of the serial-dependence null.
     """
 
@@ -177,7 +180,8 @@ class IVSearchResult:
         lines = [head, "-" * len(head)]
 
         def fmt(v: float, spec: str) -> str:
-            return f"{'-':>{spec[:-3] if spec.endswith('.3g') else spec}}" if math.isnan(v) else format(v, spec)
+            width = spec.split(".")[0]
+            return f"{'-':>{width}}" if math.isnan(v) else format(v, spec)
 
         for t in self.tests:
             decision = "reject" if t.reject else "accept"
@@ -185,7 +189,7 @@ class IVSearchResult:
                 decision += "  <- instrument s_{t-%d}" % t.lag
             lines.append(
                 f"{t.lag:>4} {t.num_pairs:>8} {t.p_value:>10.3g} {fmt(t.hsic_statistic, '11.4g')} "
-                f"{fmt(t.hsic_p_value, '10.3g')} {fmt(t.moment_statistic, '10.4g')} {t.moment_df:>4} "
+                f"{fmt(t.hsic_p_value, '10.3g')} {fmt(t.moment_statistic, '10.4g')} {t.moment_df if t.moment_df else '-':>4} "
                 f"{fmt(t.moment_p_value, '10.3g')}  {decision}"
             )
         return "\n".join(lines)
@@ -330,6 +334,52 @@ def _serial_hsic(
     return stat, float(_sps.chi2.sf((stat - (k1 - b * nu)) / b, nu))
 
 
+def _lagged_linear_fit(
+    model: LinearIVRegression,
+    table: EpisodeTable,
+    series: torch.Tensor,
+    rows: torch.Tensor,
+    k: int,
+    history: int,
+    steps_action: torch.Tensor,
+    series_gram: torch.Tensor,
+) -> IVFitDesign:
+    """2SLS of lag ``k`` from lagged cross-products of the whole table (no per-lag copies).
+
+    Rows of one episode are contiguous, so ``sum_r z_{r-k} [s_r, a_r]'`` over the lag's rows is
+    the product of two shifted views of the table minus the few pairs that straddle an episode
+    start (rows ``r >= k`` with ``t_r < k + history``). The estimator is exactly
+    :meth:`LinearIVRegression.fit` on the gathered rows.
+    """
+    M, ds = table.num_steps, table.observation.shape[1]
+    n = rows.numel()
+    head, tail = series[: M - k], steps_action[k:]
+    straddle = torch.nonzero(table.step[k:] < k + history).flatten() + k
+    zs, ds_ = series[straddle - k], steps_action[straddle]
+    cross = head.T @ tail - zs.T @ ds_
+    last = series[M - k :]
+    zz = series_gram - last.T @ last - zs.T @ zs
+    ones_head = head.new_ones(1, M - k)
+    sum_z = (ones_head @ head)[0] - zs.sum(0)
+    sum_d = (ones_head @ tail)[0] - ds_.sum(0)
+    ww, fitted_gram, wx = model._fit_moments(n, sum_d[:ds], sum_d[ds:], sum_z, zz, cross[:, :ds], cross[:, ds:])
+    residual = (table.action - table.observation @ model.coef_ - model._intercept())[rows]
+
+    def apply_instruments(L: torch.Tensor) -> torch.Tensor:
+        Ls = L / model._z_scale[:, None]
+        return (series @ Ls)[rows - k] - model._z_mean @ Ls
+
+    return IVFitDesign(residual, model.first_stage_, ww, fitted_gram, wx, apply_instruments)
+
+
+def _drop_degenerate_directions(residual: torch.Tensor) -> torch.Tensor:
+    """The residual itself, or its coordinates on its non-degenerate principal axes when it is
+    rank-deficient (e.g. one confounder shared by every action dimension and no other action
+    noise: the residual is then one scalar, and testing it as such is equivalent and cheaper)."""
+    basis = _principal_basis(residual.T @ residual / residual.shape[0])
+    return residual if basis.shape[1] == residual.shape[1] else residual @ basis
+
+
 def _principal_basis(gram: torch.Tensor) -> torch.Tensor:
     """Orthonormal basis ``[d, r]`` of the non-degenerate directions of a PSD Gram matrix."""
     eigval, eigvec = torch.linalg.eigh(gram)
@@ -385,7 +435,7 @@ def find_valid_iv(
     alpha: float | None = None,
     regression="linear",
     instrument: str = "state_action",
-    test: str = "combined",
+    test: str = "auto",
     hsic: dict | str | None = None,
     block_length: int | None = None,
     keys: dict[str, NestedKey] | None = None,
@@ -407,7 +457,10 @@ def find_valid_iv(
         instrument: ``"state_action"`` (``z = (s_{t-k}, a_{t-k-1})``, default) or ``"state"``
             (``z = s_{t-k}``, the paper's criterion).
         test: ``"combined"`` (HSIC and, when over-identified, the moment test; Bonferroni),
-            ``"hsic"`` or ``"moment"``.
+            ``"hsic"``, ``"moment"``, or ``"auto"`` (default): ``"combined"`` with a linear
+            regression, ``"hsic"`` with a nonlinear one, whose sieve approximation error makes
+            the moment test reject every lag once ``n`` is large (measured: p ~ 1e-10 at valid
+            lags of a smooth nonlinear expert, where HSIC gives 0.04 to 0.8).
         hsic: options of the HSIC test, a dict over :data:`HSIC_DEFAULTS` (``method``,
             ``num_features``, ``residual_features``, ``bandwidth``, ``null``) or a method name.
         block_length: consecutive pairs per block of the serial-dependence nulls. ``None``:
@@ -434,6 +487,9 @@ def find_valid_iv(
     if test not in TESTS:
         raise ValueError(f"test must be one of {TESTS}; got {test!r}.")
     options = _resolve_hsic(hsic)
+    if test == "auto":
+        linear = regression == "linear" or isinstance(regression, LinearIVRegression)
+        test = "combined" if linear else "hsic"
     if seed is not None:
         _check_int("seed", seed, 0)
     _make_regression(regression, 0)  # validates early
@@ -459,6 +515,8 @@ def find_valid_iv(
     need_hsic = test in ("combined", "hsic")
     psi_all = feature_map(series) if need_hsic else None
     regression_name = regression if isinstance(regression, str) else repr(regression)
+    steps_action = torch.cat([table.observation, table.action], dim=1)  # [s_t, a_t] per row
+    series_gram = series.T @ series
 
     tests = []
     for k in range(1, max_lag + 1):
@@ -477,18 +535,22 @@ def find_valid_iv(
                 f"Lag {k}: {n} pairs make only {num_blocks} blocks of {block_length}; the serial-dependence null "
                 f"needs >= {MIN_BLOCKS}. Pass a smaller block_length or use more trajectories."
             )
-        x, y, z = table.observation[rows], table.action[rows], series[rows - k]
         model = _make_regression(regression, seeds[2 + 2 * k - 2])
-        fit = model._fit_arrays(x, y, z)
+        if type(model) is LinearIVRegression:
+            fit = _lagged_linear_fit(model, table, series, rows, k, history, steps_action, series_gram)
+        else:
+            x, y, z = table.observation[rows], table.action[rows], series[rows - k]
+            fit = model._fit_arrays(x, y, z)
         residual = fit.residual
 
         hsic_stat = hsic_p = math.nan
         if need_hsic:
+            tested = _drop_degenerate_directions(residual)
             res_map = KernelFeatureMap.fit(
-                residual, kind=options["method"], num_features=min(options["residual_features"], n),
+                tested, kind=options["method"], num_features=min(options["residual_features"], n),
                 bandwidth=options["bandwidth"], seed=seeds[2 + 2 * k - 1],
             )
-            phi = res_map(residual)
+            phi = res_map(tested)
             if options["null"] == "block":
                 hsic_stat, hsic_p = _serial_hsic(phi, psi_all, rows - k, members)
             else:

@@ -280,23 +280,37 @@ class LinearIVRegression(_IVRegressionBase):
         n = x.shape[0]
         self._check_identified(n, x.shape[1], z.shape[1])
         ones = x.new_ones(1, n)
-        mx, my, mz = (ones @ x)[0] / n, (ones @ y)[0] / n, (ones @ z)[0] / n
-        zz = z.T @ z - n * torch.outer(mz, mz)
+        ww, fitted_gram, wx = self._fit_moments(
+            n, (ones @ x)[0], (ones @ y)[0], (ones @ z)[0], z.T @ z, z.T @ x, z.T @ y
+        )
+        residual = y - x @ self.coef_ - self._intercept()
+
+        def apply_instruments(L: torch.Tensor) -> torch.Tensor:
+            Ls = L / self._z_scale[:, None]
+            return z @ Ls - self._z_mean @ Ls
+
+        return IVFitDesign(residual, self.first_stage_, ww, fitted_gram, wx, apply_instruments)
+
+    def _fit_moments(self, n, sum_x, sum_y, sum_z, zz, zx, zy):
+        """2SLS from the sums and raw cross-products ``z'z, z'x, z'y`` of ``n`` rows.
+
+        Returns ``(W'W, X_hat'X_hat, W'X)`` of the centred, standardised instrument ``W``.
+        """
+        self._check_identified(n, zx.shape[1], zz.shape[0])
+        mx, my, mz = sum_x / n, sum_y / n, sum_z / n
+        zz = zz - n * torch.outer(mz, mz)
         scale = (torch.diagonal(zz) / n).clamp(min=0).sqrt()
         scale = torch.where(scale > 1e-12 * (1 + mz.abs()), scale, torch.ones_like(scale))
         ww = zz / torch.outer(scale, scale)
-        wx = (z.T @ x - n * torch.outer(mz, mx)) / scale[:, None]
-        wy = (z.T @ y - n * torch.outer(mz, my)) / scale[:, None]
+        wx = (zx - n * torch.outer(mz, mx)) / scale[:, None]
+        wy = (zy - n * torch.outer(mz, my)) / scale[:, None]
         self._x_mean, self._z_mean, self._z_scale, self._y_mean = mx, mz, scale, my
         self.coef_, self.first_stage_, ww, fitted_gram, wx = _solve_moments(ww, wx, wy, self.ridge)
-        self._set_dims(x, y, z)
-        residual = y - x @ self.coef_ - (my - mx @ self.coef_)
+        self.n_features_in_, self.n_instruments_in_, self.n_targets_ = zx.shape[1], zz.shape[0], zy.shape[1]
+        return ww, fitted_gram, wx
 
-        def apply_instruments(L: torch.Tensor) -> torch.Tensor:
-            Ls = L / scale[:, None]
-            return z @ Ls - mz @ Ls
-
-        return IVFitDesign(residual, self.first_stage_, ww, fitted_gram, wx, apply_instruments)
+    def _intercept(self) -> torch.Tensor:
+        return self._y_mean - self._x_mean @ self.coef_
 
     def _x_basis(self, x):
         return x - self._x_mean
@@ -307,7 +321,7 @@ class LinearIVRegression(_IVRegressionBase):
     @property
     def intercept_(self) -> torch.Tensor:
         self._check_fitted()
-        return self._y_mean - self._x_mean @ self.coef_
+        return self._intercept()
 
     def __repr__(self) -> str:
         return f"LinearIVRegression(ridge={self.ridge:g})"

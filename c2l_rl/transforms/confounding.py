@@ -70,6 +70,7 @@ confounders have their own generator, set by ``seed`` or :meth:`set_seed`
 """
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from collections.abc import Sequence
@@ -254,6 +255,13 @@ class ConfoundingNoise(Transform):
         self.seed = int(seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), _STREAM_TAG]))
         self.__dict__["_block"], self.__dict__["_block_index"] = None, 0
+
+    def clone(self) -> ConfoundingNoise:
+        """A detached copy with its own generator (continuing from the same state)."""
+        out = super().clone()
+        out._rng = copy.deepcopy(self._rng)
+        out.__dict__.update(_pending=None, _recorded_commanded=None, _step_records=None, _bounds=False)
+        return out
 
     def set_container(self, container) -> None:
         super().set_container(container)

@@ -17,11 +17,15 @@ overwrite: false
 progress: true
 
 # Per-env confounding scale (std of u, before the weights). Heavy clipping breaks the additive
-# model Stage I relies on (a_t = pi(s_t) + noise): these keep the clipped share of action
-# entries small with the shipped experts (measured by benchmarks/../collect_demos; re-measure when
-# the experts change: the summary prints clipped_fraction).
+# model Stage I relies on (a_t = pi(s_t) + noise): keep the share of clipped action entries
+# small. Measured with the experts shipped on 2026-12-12 (still training; d = 3, unit weights,
+# 3 trajectories of <= 300 steps; the summary prints clipped_fraction, re-check after retraining):
+#   LunarLanderContinuous  scale 0.05: 2.6%   0.1: 2.6%   0.2: 6.6%   0.3: 15%
+#   HalfCheetahBullet      scale 0.05: 6.5%   0.1: 7.8%   0.2: 15%    0.3: 24%  (expert near its bounds)
+#   AntBullet              scale 0.1: 0.0%    0.2: 0.1%   0.3: 4.4%
+# Linear is unbounded (never clips).
 default_scales:
   Linear: 0.5
   LunarLanderContinuous: 0.1
   HalfCheetahBullet: 0.1
-  AntBullet: 0.1
+  AntBullet: 0.2

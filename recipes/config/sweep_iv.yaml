@@ -8,7 +8,7 @@ defaults:
   - env: Linear
   - study: trajectories
   - profile: quick
-  - override hydra/launcher: joblib
+  - override hydra/launcher: joblib_local   # joblib, n_jobs=2 (sweep_utils.register_config_groups)
 
 # ---- the cell (swept by the study and profile groups, or on the command line)
 env: ???
@@ -39,9 +39,6 @@ threads: 1
 progress: false           # tqdm bar while a job collects its dataset
 
 hydra:
-  launcher:
-    n_jobs: 2
-    verbose: 10           # joblib prints "Done k tasks | elapsed ..." as jobs finish
   sweep:
     dir: outputs/sweeps/multirun/iv/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}

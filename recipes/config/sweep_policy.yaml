@@ -8,7 +8,7 @@ defaults:
   - env: Linear
   - setting: confounded
   - profile: quick
-  - override hydra/launcher: joblib
+  - override hydra/launcher: joblib_local   # joblib, n_jobs=2 (sweep_utils.register_config_groups)
 
 # ---- the cell
 env: ???
@@ -66,9 +66,6 @@ threads: 1
 progress: false
 
 hydra:
-  launcher:
-    n_jobs: 2
-    verbose: 10
   sweep:
     dir: outputs/sweeps/multirun/policy/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}

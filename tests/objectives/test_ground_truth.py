@@ -6,17 +6,19 @@ confounders ``u ~ Laplace`` acting on 3 consecutive actions, ``a_t = -K s_t + u_
 instrument ``s_{t-k}`` is valid for ``k >= d - 1 = 2`` (what Stage I finds); ``k = 1`` is not.
 Every method fits a linear actor; the figure of merit is ``|K_hat - K|_F / |K|_F``.
 
-Measured over data seeds 0-9 with this file's recipe (``python tests/objectives/test_ground_truth.py``)
-the relative errors are BC 0.33-0.43, ResiduIL and DoubIL 0.65-0.81 x BC, C2L* 0.06-0.35 x BC and
-C2L 0.10-0.26 x BC.
+Measured over data seeds 0-9 with this file's recipe (``python tests/objectives/test_ground_truth.py``,
+about 8 s per seed on one thread) the relative errors are BC 0.31-0.43, ResiduIL 0.65-0.80 x BC,
+DoubIL 0.65-0.81 x BC, C2L* 0.06-0.28 x BC and C2L 0.10-0.26 x BC (seed 0, tested here:
+BC 0.341, ResiduIL 0.273, DoubIL 0.274, C2L* 0.096, C2L 0.085).
 
 On the default system (``system_seed=0``) C2L's ``k``-step rollouts of the BC policy carry a
 structural bias: beyond one step, BC's actions are not the conditional law of the demonstrated
-actions given ``s_{t-k}`` (the confounders that persist are missing), so the simulated
-``P(s_t | s_{t-k})`` is off and C2L's error is about 0.35-0.4 x BC's there (0.5-0.8 x BC with
-other confounder weights), while C2L* stays at <= 0.1 x BC. This file does not hide that: it
-is why ``system_seed=1`` (slower closed loop, where the BC rollouts nearly reproduce the
-two-step law) is the setting that can show C2L recovering the gain.
+actions given ``s_{t-k}`` (the persisting confounders are missing), so the simulated
+``P(s_t | s_{t-k})`` is off. Closed-form population values (1000 trajectories, equal weights,
+scale 0.05) put C2L's error at 0.35-0.4 x BC there, and 0.5-0.8 x BC with other confounder
+weights, while the minimax IV estimate (C2L*) has no such bias. That is why this test uses
+``system_seed=1`` (a slower closed loop, where the BC rollouts nearly reproduce the two-step
+law: C2L's population error is 0.07 x BC) to show C2L recovering the gain.
 """
 from __future__ import annotations
 
@@ -113,6 +115,7 @@ def run_methods(seed: int, *, num_samples: int = 4) -> tuple[dict[str, float], d
     return errors, seconds
 
 
+@pytest.mark.filterwarnings("ignore:The name target_actor_network_params")  # torchrl's BCLoss
 def test_iv_methods_with_the_valid_lag_recover_the_lqr_gain_and_lag_one_baselines_do_not():
     errors, _ = run_methods(seed=0)
     bc = errors["BC"]

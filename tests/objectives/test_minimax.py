@@ -255,3 +255,22 @@ def test_input_validation():
     wrong_mask["iv_mask"] = wrong_mask["iv_mask"].float()
     with pytest.raises(ValueError, match="bool"):
         loss(wrong_mask)
+
+
+def test_stochastic_actor_is_played_with_its_deterministic_action():
+    from tensordict.nn import NormalParamExtractor
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    torch.manual_seed(0)
+    net = TensorDictModule(nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()), ["observation"], ["loc", "scale"])
+    actor = ProbabilisticActor(net, in_keys=["loc", "scale"], out_keys=["action"], distribution_class=TanhNormal)
+    data = _batch()
+    f = nn.Linear(3, 2)
+    out = MinimaxIVLoss(actor, f)(data)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        deterministic = actor(TensorDict(observation=data["observation"], batch_size=data.batch_size))["action"]
+    fixed = TensorDictModule(lambda obs: deterministic, ["observation"], ["action"])  # same predictions
+    torch.testing.assert_close(out["loss_actor"], MinimaxIVLoss(fixed, f)(data)["loss_actor"])
+    out["loss_actor"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())

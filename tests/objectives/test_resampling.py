@@ -1,7 +1,6 @@
 """resample_from_iv (simulator rollouts from s_{t-k}) and ResamplingIVLoss (C2L, DoubIL)."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -315,4 +314,4 @@ def test_set_keys_and_validation():
         loss(flat_resampled)
     with pytest.raises(ValueError, match="one action per resampled state"):
         ResamplingIVLoss(nn.Linear(3, 4))(data)
-    np.testing.assert_equal(ResamplingIVLoss(actor).double_sample, False)
+    assert ResamplingIVLoss(actor).double_sample is False

@@ -179,7 +179,7 @@ def test_closure_is_evaluated_and_returned():
         return loss
 
     assert opt.step(closure).item() == 9.0
-    assert float(p) < 3.0
+    assert p.item() < 3.0
 
 
 @pytest.mark.parametrize(

@@ -25,7 +25,7 @@ def run_sweep(script: str, tmp: Path, *overrides: str) -> str:
     """Runs a sweep recipe as a Hydra multirun in ``tmp``; returns its combined output."""
     cmd = [sys.executable, str(RECIPES / script), "-m",
            f"results_root={tmp / 'results'}", f"data_root={tmp / 'data'}",
-           f"hydra.sweep.dir={tmp / 'multirun'}", "hydra.launcher.n_jobs=2", *overrides]
+           f"hydra.sweep.dir={tmp / 'multirun'}", *overrides]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=300)
     out = proc.stdout + proc.stderr
@@ -45,7 +45,7 @@ IV_CELLS = ("env=Linear", "study=trajectories", "num_trajectories=10,20", "hydra
 def iv_sweep(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("iv")
     first = run_sweep("sweep_iv.py", tmp, *IV_CELLS)
-    second = run_sweep("sweep_iv.py", tmp, *IV_CELLS)
+    second = run_sweep("sweep_iv.py", tmp, *IV_CELLS, "hydra/launcher=basic")  # in-process: cheaper
     return tmp, first, second
 
 
@@ -70,19 +70,6 @@ def test_iv_rerun_skips_finished_cells(iv_sweep):
     assert second.count("[skip]") == 2 and "collecting dataset" not in second
     rows = rows_in(tmp / "results" / "iv" / "quick" / "Linear")
     assert all(r["wall_s"] < 60 for r in rows.values())
-
-
-def test_iv_changed_settings_recompute_identically_seeded_cells(iv_sweep, tmp_path):
-    tmp, _, _ = iv_sweep
-    folder = tmp / "results" / "iv" / "quick" / "Linear"
-    before = rows_in(folder)
-    out = run_sweep("sweep_iv.py", tmp, *IV_CELLS[:-1], "max_lag=3")
-    after = rows_in(folder)
-    assert "stale result" in out and out.count("[skip]") == 0
-    for name in before:
-        assert after[name]["settings_hash"] != before[name]["settings_hash"]
-        # Same data and seed: the p-values of the lags both runs tested agree exactly.
-        assert after[name]["p_values"] == before[name]["p_values"][:3]
 
 
 def test_policy_sweep_and_plots(tmp_path):
@@ -138,6 +125,25 @@ def test_dataset_cache_reuses_prefix_and_is_reproducible(tmp_path):
         sweep_utils.first_trajectories(data, 7)
     other = sweep_utils.DatasetSpec(**{**spec.__dict__, "seed": 4})
     assert other.key != spec.key and not list(tmp_path.glob("Linear/.*tmp"))
+
+
+def test_run_cell_skips_finished_and_recomputes_stale_cells(tmp_path):
+    calls = []
+
+    def compute(cfg):
+        calls.append(cfg["alpha"])
+        return {"lag": 2, "p": float("nan")}
+
+    cfg = {"env": "Linear", "rep": 0, "alpha": 0.01, "profile_name": "quick", "results_root": str(tmp_path),
+           "threads": 1, "max_steps": 200, "max_steps_cap": 100}
+    kwargs = dict(sweep="iv", cell={"env": "Linear", "rep": 0}, cell_keys=("env", "rep"), name="c", compute=compute)
+    row = sweep_utils.run_cell(cfg, **kwargs)
+    assert row["lag"] == 2 and row["p"] is None and row["settings"]["max_steps"] == 100  # capped, NaN -> null
+    assert sweep_utils.run_cell(cfg, **kwargs)["created"] == row["created"] and calls == [0.01]
+    changed = sweep_utils.run_cell({**cfg, "alpha": 0.05}, **kwargs)
+    assert calls == [0.01, 0.05] and changed["settings_hash"] != row["settings_hash"]
+    assert sweep_utils.run_cell({**cfg, "alpha": 0.05, "threads": 1, "tag": ""}, **kwargs) == changed
+    assert json.loads((tmp_path / "iv" / "quick" / "Linear" / "c.json").read_text()) == changed
 
 
 def test_cached_computes_once_and_finished_row_detects_stale(tmp_path):

@@ -183,6 +183,13 @@ def test_deterministic_for_a_seed():
     assert torch.equal(a["sim_state"][0], c["sim_state"][0])  # the env's own seed is untouched
 
 
+def test_clone_has_its_own_generator():
+    cn = ConfoundingNoise(2, seed=5)
+    copy_ = cn.clone()
+    assert copy_._rng is not cn._rng
+    assert torch.equal(copy_._draw_confounders((4,)), cn._draw_confounders((4,)))  # same state, own stream
+
+
 # ------------------------------------------------------------- batched envs
 def test_inside_batched_env_raises_clear_error():
     def inner():
@@ -229,7 +236,7 @@ def test_serial_outer_partial_resets():
 
 def test_parallel_outer_collector():
     cn = ConfoundingNoise(2, distribution="exponential", scale=0.5, seed=4)
-    env = TransformedEnv(ParallelEnv(2, [linear_factory(6, 0), linear_factory(9, 1)]), cn)
+    env = TransformedEnv(ParallelEnv(2, [linear_factory(6, 0), linear_factory(9, 1)], mp_start_method="fork"), cn)
     try:
         collector = Collector(env, expert(), frames_per_batch=40, total_frames=40,
                               auto_register_policy_transforms=False)

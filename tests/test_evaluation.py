@@ -1,0 +1,116 @@
+"""evaluate_policy: action errors against the clean expert, returns and their normalisation."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+import c2l_rl.experts
+from c2l_rl import evaluate_policy, load_expert, make_env
+from c2l_rl.evaluation import PolicyEvaluation
+
+CONFOUNDING = dict(duration=3, distribution="laplace", scale=0.3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _scaled_expert(factor: float) -> TensorDictModule:
+    gain = load_expert("Linear").module.gain
+    lin = nn.Linear(3, 2, bias=False)
+    with torch.no_grad():
+        lin.weight.copy_(-factor * gain)
+    return TensorDictModule(lin, in_keys=["observation"], out_keys=["action"])
+
+
+def test_the_expert_scores_zero_error_and_normalised_return_one():
+    expert = load_expert("Linear")
+    result = evaluate_policy(expert, "Linear", expert=expert, episodes=3, seed=0, max_steps=30,
+                             confounding=CONFOUNDING)
+    assert result.mse_clean == 0.0 and result.mse_confounded == 0.0
+    assert result.trajectory_error_clean == 0.0 and result.trajectory_error_confounded == 0.0
+    assert result.J == result.J_expert and result.J_normalized == 1.0
+    assert result.reference == "measured" and result.J_random < result.J_expert
+
+
+def test_action_errors_match_a_direct_computation_on_seeded_expert_rollouts():
+    expert = load_expert("Linear")
+    policy = _scaled_expert(1.2)
+    episodes, seed, max_steps = 3, 5, 25
+    result = evaluate_policy(policy, "Linear", expert=expert, episodes=episodes, seed=seed, max_steps=max_steps)
+    gain = expert.module.gain
+    sq, steps, frob = 0.0, 0, []
+    for i in range(episodes):  # episode i is seeded with seed + i
+        env = make_env("Linear", seed=seed + i, max_steps=max_steps)
+        obs = env.rollout(max_steps, expert)["observation"].double()
+        err = ((0.2 * obs @ gain.double().T) ** 2).sum()
+        sq, steps = sq + float(err), steps + obs.shape[0]
+        frob.append(math.sqrt(float(err)))
+    assert result.mse_clean == pytest.approx(sq / steps, rel=1e-5)
+    assert result.trajectory_error_clean == pytest.approx(sum(frob) / episodes, rel=1e-5)
+    assert result.mse_confounded is None and result.trajectory_error_confounded is None
+    # the LQR gain is optimal: a detuned gain earns less on the same seeded episodes
+    assert result.J < result.J_expert and result.J_normalized < 1.0
+
+
+def test_confounded_rollouts_visit_other_states():
+    expert = load_expert("Linear")
+    result = evaluate_policy(_scaled_expert(1.2), "Linear", expert=expert, episodes=3, seed=0, max_steps=30,
+                             confounding=CONFOUNDING)
+    # the confounders excite the system: larger states, larger action errors of a detuned gain
+    assert result.mse_confounded > 2 * result.mse_clean
+    assert result.trajectory_error_confounded > result.trajectory_error_clean
+
+
+def test_seeded_and_reproducible():
+    expert = load_expert("Linear")
+    kwargs = dict(expert=expert, episodes=2, max_steps=20, confounding=CONFOUNDING)
+    a = evaluate_policy(_scaled_expert(0.8), "Linear", seed=1, **kwargs)
+    b = evaluate_policy(_scaled_expert(0.8), "Linear", seed=1, **kwargs)
+    c = evaluate_policy(_scaled_expert(0.8), "Linear", seed=2, **kwargs)
+    assert a == b
+    assert a.mse_clean != c.mse_clean and a.J != c.J
+
+
+def test_expert_record_is_used_when_it_matches_the_evaluation(monkeypatch):
+    record = {"J_expert": {"mean": -10.0, "max_steps": 20}, "J_random": {"mean": -110.0, "max_steps": 20}}
+    monkeypatch.setattr(c2l_rl.experts, "expert_record", lambda name: record)
+    expert = load_expert("Linear")
+    result = evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=20)
+    assert result.reference == "expert record"
+    assert (result.J_expert, result.J_random) == (-10.0, -110.0)
+    assert result.J_normalized == pytest.approx((result.J + 110.0) / 100.0)
+    # a record measured with another episode length is not comparable: measured instead
+    other = evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=15)
+    assert other.reference == "measured" and other.J_normalized == 1.0
+
+
+def test_defaults_repr_and_dict():
+    result = evaluate_policy(load_expert("Linear"), "Linear", expert=None, episodes=1, seed=0, max_steps=10,
+                             env_kwargs=dict(noise_scale=0.05))
+    assert isinstance(result, PolicyEvaluation) and result.mse_clean == 0.0
+    text = repr(result)
+    assert "action MSE vs expert" in text and "normalised" in text and "n/a" in text
+    d = result.as_dict()
+    assert d["env_name"] == "Linear" and d["max_steps"] == 10 and set(d) >= {"J", "J_normalized", "mse_clean"}
+
+
+def test_input_validation():
+    expert = load_expert("Linear")
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate_policy(expert, "Linear", expert=expert, episodes=0, seed=0)
+    with pytest.raises(ValueError, match="seed"):
+        evaluate_policy(expert, "Linear", expert=expert, episodes=1, seed=-1)
+    with pytest.raises(ValueError, match="Unknown env"):
+        evaluate_policy(expert, "CartPole", expert=expert, episodes=1, seed=0)
+    wrong = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
+    with pytest.raises(ValueError, match="expert's"):
+        evaluate_policy(wrong, "Linear", expert=expert, episodes=1, seed=0, max_steps=5)
