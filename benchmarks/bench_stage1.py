@@ -61,6 +61,41 @@ def linear_env_dataset(duration: int, distribution: str, *, num_trajectories: in
                                   confounding=confounding)
 
 
+def fast_linear_dataset(duration: int, distribution: str, *, num_trajectories: int, max_steps: int, seed: int,
+                        scale: float | None = None):
+    """The same demonstrations as :func:`linear_env_dataset`, simulated directly in numpy (~100x faster).
+
+    Same system (``LinearSystemEnv`` defaults: ``A``, ``B``, LQR gain, ``N(0, 0.1^2)`` state noise,
+    ``N(0, 1)`` initial state) and the same ``ConfoundingNoise`` law (``u`` i.i.d., each acting on
+    ``d`` consecutive actions with weight 1, pre-episode confounders drawn at reset, shared by the
+    action dimensions); only the random streams differ.
+    """
+    from tensordict import TensorDict
+
+    from c2l_rl.envs.linear import LinearSystemEnv
+    from c2l_rl.noise import sample_noise
+
+    env = LinearSystemEnv(**GRID_ENV, seed=0)
+    A, B, K = env.A, env.B, env.expert_gain.double().numpy()
+    scale = GRID_CONFOUNDING["scale"] if scale is None else scale
+    rng = np.random.default_rng(seed)
+    N, T = num_trajectories, max_steps
+    u = scale * sample_noise(rng, distribution, (N, T + duration - 1, 1))
+    s = env.init_scale * rng.standard_normal((N, A.shape[0]))
+    obs, act = np.zeros((N, T, A.shape[0])), np.zeros((N, T, B.shape[1]))
+    for t in range(T):
+        a = -s @ K.T + u[:, t : t + duration].sum(1)
+        obs[:, t], act[:, t] = s, a
+        s = s @ A.T + a @ B.T + env.noise_scale * rng.standard_normal(s.shape)
+    done = torch.zeros(N, T, 1, dtype=torch.bool)
+    done[:, -1] = True
+    return TensorDict(
+        {"observation": torch.tensor(obs, dtype=torch.float32), "action": torch.tensor(act, dtype=torch.float32),
+         ("next", "done"): done, ("collector", "mask"): torch.ones(N, T, dtype=torch.bool)},
+        batch_size=[N, T],
+    )
+
+
 def synthetic_tcn(n_pairs: int, *, state_dim: int, action_dim: int, duration: int = 3, seed: int = 0,
                   num_trajectories: int = 20, max_lag: int = 10):
     """A fast linear k-TCN dataset ([N, T] TensorDict) with about ``n_pairs`` pairs per lag (timing only)."""
@@ -143,8 +178,9 @@ def _accuracy_job(job):
     from c2l_rl.stats.ab_criterion import find_valid_iv
 
     lengths = sorted(int(t) for t in args.lengths)
-    data = linear_env_dataset(duration, distribution, num_trajectories=args.num_trajectories,
-                              max_steps=lengths[-1], seed=seed, scale=args.scale)
+    make = linear_env_dataset if args.generator == "env" else fast_linear_dataset
+    data = make(duration, distribution, num_trajectories=args.num_trajectories, max_steps=lengths[-1], seed=seed,
+                scale=args.scale)
     out = []
     for T in lengths:
         with warnings.catch_warnings():
@@ -169,7 +205,8 @@ def run_accuracy(args):
             for s in range(args.datasets)]
     t0 = time.time()
     rows = [r for chunk in _pool_map(_accuracy_job, jobs, args.workers) for r in chunk]
-    print(f"\nStage I accuracy: Linear env (LQR expert, {GRID_ENV}), {args.num_trajectories} trajectories, "
+    source = "make_env + ConfoundingNoise + collect_demonstrations" if args.generator == "env" else "numpy re-simulation"
+    print(f"\nStage I accuracy ({source}): Linear env (LQR expert, {GRID_ENV}), {args.num_trajectories} trajectories, "
           f"ConfoundingNoise {dict(GRID_CONFOUNDING, scale=args.scale or GRID_CONFOUNDING['scale'])}, "
           f"instrument={args.instrument}, regression={args.regression}, test={args.test}, max_lag={args.max_lag}, "
           f"{args.datasets} datasets per cell, default alpha; {time.time() - t0:.0f} s")
@@ -201,8 +238,9 @@ def _calibration_job(job):
     _one_thread()
     from c2l_rl.stats import ab_criterion as ab
 
-    data = linear_env_dataset(duration, distribution, num_trajectories=args.num_trajectories,
-                              max_steps=args.max_steps, seed=seed, scale=args.scale)
+    make = linear_env_dataset if args.generator == "env" else fast_linear_dataset
+    data = make(duration, distribution, num_trajectories=args.num_trajectories, max_steps=args.max_steps, seed=seed,
+                scale=args.scale)
     out = []
     for null in ("block", "iid"):
         res = ab.find_valid_iv(data, max_lag=duration + 1, seed=seed, hsic={"null": null},
@@ -253,6 +291,8 @@ def main(argv=None):
     parser.add_argument("--regression", default="linear")
     parser.add_argument("--test", default="auto")
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--generator", choices=("env", "fast"), default="env",
+                        help="accuracy/calibration data: the real TorchRL pipeline or its numpy re-simulation")
     args = parser.parse_args(argv)
     if args.mode == "timing":
         args.max_lag = args.max_lag or 10

@@ -29,6 +29,7 @@ _EXPORTS: dict[str, str] = {
     "ENV_NAMES": "c2l_rl.envs.registry",
     "LinearSystemEnv": "c2l_rl.envs.linear",
     "restore_sim_state": "c2l_rl.envs.sim_state",
+    "sim_state_dim": "c2l_rl.envs.sim_state",
     # transforms
     "ConfoundingNoise": "c2l_rl.transforms.confounding",
     "IVFinder": "c2l_rl.transforms.iv",
@@ -38,6 +39,7 @@ _EXPORTS: dict[str, str] = {
     "load_demonstrations": "c2l_rl.data.demonstrations",
     "summarize_demonstrations": "c2l_rl.data.demonstrations",
     "resample_from_iv": "c2l_rl.data.resampling",
+    "usable_iv_steps": "c2l_rl.data.resampling",
     # stats (Stage I)
     "hsic_test": "c2l_rl.stats.hsic",
     "HSICResult": "c2l_rl.stats.hsic",
@@ -53,6 +55,7 @@ _EXPORTS: dict[str, str] = {
     # experts and evaluation
     "load_expert": "c2l_rl.experts",
     "evaluate_policy": "c2l_rl.evaluation",
+    "PolicyEvaluation": "c2l_rl.evaluation",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -345,6 +345,14 @@ def finished_row(path: Path, settings_hash: str) -> dict | None:
     return row
 
 
+def quiet_library_logs() -> None:
+    """Keeps per-job logs readable: torchrl's storage INFO lines and BCLoss's annotation warning off."""
+    import warnings
+
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message="The name target_actor_network_params")
+
+
 def run_cell(cfg, *, sweep: str, cell: dict, cell_keys: tuple[str, ...], name: str,
              compute: Callable[[dict], dict], ignore_keys: tuple[str, ...] = ()) -> dict:
     """Runs one sweep cell: skip if finished, else ``compute(resolved_cfg)`` and store the row.
@@ -363,6 +371,7 @@ def run_cell(cfg, *, sweep: str, cell: dict, cell_keys: tuple[str, ...], name: s
     """
     resolved = resolve_job_config(cfg)
     torch.set_num_threads(int(resolved.get("threads", 1)))
+    quiet_library_logs()
     settings = settings_of(resolved, tuple(cell_keys) + tuple(ignore_keys))
     settings["expert"] = expert_fingerprint(resolved["env"], resolved.get("env_kwargs"))
     settings_hash = stable_hash(settings)

@@ -170,13 +170,21 @@ def train_loss(
     log_prefix: str = "",
     progress: bool = True,
     desc: str = "train",
+    lr_schedule: str = "constant",
 ) -> TrainLog:
     """Minimises the sum of the ``loss_*`` outputs of ``loss_module`` for ``steps`` batches.
 
     With several players (``loss_actor`` + ``loss_discriminator`` of :class:`~c2l_rl.MinimaxIVLoss`)
     each loss depends only on its own player's parameters, so one backward of the sum and one
     (optimistic) optimiser step with a parameter group per player is a simultaneous game step.
+    ``lr_schedule="linear"`` decays the learning rate linearly to 0, which lets optimistic
+    steps settle on the equilibrium instead of orbiting it at a distance of order ``lr``.
     """
+    if lr_schedule not in ("constant", "linear"):
+        raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {lr_schedule!r}.")
+    scheduler = None
+    if lr_schedule == "linear":
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: 1.0 - i / steps)
     log = TrainLog()
     start = time.perf_counter()
     bar = tqdm(range(steps), desc=desc, disable=not progress, leave=False, mininterval=1.0)
@@ -187,6 +195,8 @@ def train_loss(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
         if step % log_every == 0 or step == steps - 1:
             values = {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
             for key, value in values.items():
@@ -293,9 +303,10 @@ def train_policy(
         )
         loss = ResamplingIVLoss(actor, double_sample=rs["double_sample"])
         optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
+    schedule = cfg["minimax"].get("lr_schedule", "constant") if method in ("residuil", "c2l_star") else "constant"
     buffer = make_buffer(valid_steps(annotated, mask, "iv_mask"), train_cfg["batch_size"], seed)
     log = train_loss(loss, buffer, optimizer, steps=train_cfg["steps"], log_every=train_cfg["log_every"],
-                     logger=logger, log_prefix=prefix, progress=progress, desc=method)
+                     logger=logger, log_prefix=prefix, progress=progress, desc=method, lr_schedule=schedule)
     return actor, log
 
 

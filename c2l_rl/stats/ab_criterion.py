@@ -28,8 +28,8 @@ What is tested (choices that decide calibration and power; measured in
   error is enough to make it reject every lag.
 * **A null for serially dependent pairs.** Consecutive pairs of one trajectory are not
   independent (``R_t`` is a moving average of confounders, ``z_t`` an autoregression), and
-  the i.i.d. HSIC null then rejects valid lags far too often (measured: 41% of the time at
-  level 0.05). Both tests therefore estimate their null from block sums: each trajectory is
+  the i.i.d. HSIC null then rejects valid lags far too often (measured on the Linear env:
+  34% of 270 valid-lag tests at level 0.05, 10% at 0.001). Both tests therefore estimate their null from block sums: each trajectory is
   cut into blocks of ``block_length`` consecutive pairs, block sums of the statistic's
   summands are treated as independent, and the null's cumulants are unbiased
   U-statistics of the blocks (HSIC: ``sum lambda chi2_1`` matched to three cumulants; moment
@@ -48,15 +48,14 @@ linearly in ``n`` under the alternative), so power is not lost: the selection is
 At ``n = 20,000`` pairs the level is ``5e-4``.
 
 Examples:
-    >>> import torch
-    >>> from c2l_rl.stats.ab_criterion import find_valid_iv
-    >>> from c2l_rl.stats._synthetic import linear_tcn_demonstrations
-    >>> data = linear_tcn_demonstrations(num_trajectories=10, max_steps=400, duration=3,
-    ...                                  distribution="laplace", seed=0)
+    >>> from c2l_rl import collect_demonstrations, find_valid_iv, make_env
+    >>> env = make_env("Linear", batch_size=(10,), max_steps=400, seed=0)
+    >>> data = collect_demonstrations(env, env.base_env.expert_policy(), 10, max_steps=400, seed=0,
+    ...                               confounding=dict(duration=3, distribution="laplace", scale=0.5))
     >>> result = find_valid_iv(data, max_lag=4, seed=0)
     >>> result.lag                       # d - 1 = 2
     2
-    >>> [bool(p <= result.alpha) for p in result.p_values]
+    >>> [t.reject for t in result.tests]
     [True, False, False, False]
 """
 from __future__ import annotations
@@ -209,7 +208,6 @@ class IVSearchResult:
 def default_alpha(num_pairs: int) -> float:
     """The default level ``min(0.01, 10 / n)`` for ``n`` pairs (see the module docstring)."""
     return min(DEFAULT_ALPHA, 10.0 / max(int(num_pairs), 1))
-
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -425,6 +423,76 @@ def _moment_test(fit: IVFitDesign, dz: int, members: torch.Tensor) -> tuple[floa
     return wald, rank, float(_sps.f.sf(f_stat, rank, nb - rank))
 
 
+@dataclass
+class _SearchContext:
+    """What every lag's test shares (built once by :func:`find_valid_iv`)."""
+
+    table: EpisodeTable
+    series: torch.Tensor  # [M, dz] instrument variable per row: z_t = series[r - k]
+    history: int  # 1 when the instrument holds a_{t-k-1}
+    psi_all: torch.Tensor | None  # [M, q] instrument features (None without HSIC)
+    steps_action: torch.Tensor  # [M, ds + da] (s_t, a_t) per row
+    series_gram: torch.Tensor  # series' series
+    regression: object
+    test: str
+    options: dict
+    block_length: int
+    alpha: float
+
+
+def _test_lag(ctx: _SearchContext, k: int, *, regression_seed: int, feature_seed: int) -> LagTest:
+    """Fits ``l`` for lag ``k`` and tests its residual against ``z_t`` (HSIC and/or moment test)."""
+    table, series, history, options = ctx.table, ctx.series, ctx.history, ctx.options
+    rows = table.lagged_rows(k, history=history)
+    n = int(rows.numel())
+    min_pairs = max(50, 4 * (series.shape[1] + 1))
+    if n < min_pairs:
+        raise ValueError(
+            f"Lag {k} has {n} usable pairs (pairs never cross an episode end or padding and need "
+            f"t >= {k + history}); at least {min_pairs} are needed. Lower max_lag or collect more/longer trajectories."
+        )
+    members = _block_members(table, rows, k + history, ctx.block_length)
+    num_blocks = int(members.shape[0])
+    if num_blocks < MIN_BLOCKS:
+        raise ValueError(
+            f"Lag {k}: {n} pairs make only {num_blocks} blocks of {ctx.block_length}; the serial-dependence null "
+            f"needs >= {MIN_BLOCKS}. Pass a smaller block_length or use more trajectories."
+        )
+    model = _make_regression(ctx.regression, regression_seed)
+    if type(model) is LinearIVRegression:
+        fit = _lagged_linear_fit(model, table, series, rows, k, history, ctx.steps_action, ctx.series_gram)
+    else:
+        fit = model._fit_arrays(table.observation[rows], table.action[rows], series[rows - k])
+
+    hsic_stat = hsic_p = math.nan
+    if ctx.psi_all is not None:
+        tested = _drop_degenerate_directions(fit.residual)
+        phi = KernelFeatureMap.fit(
+            tested, kind=options["method"], num_features=min(options["residual_features"], n),
+            bandwidth=options["bandwidth"], seed=feature_seed,
+        )(tested)
+        if options["null"] == "block":
+            hsic_stat, hsic_p = _serial_hsic(phi, ctx.psi_all, rows - k, members)
+        else:
+            r = hsic_test_features(phi, ctx.psi_all[rows - k], alpha=ctx.alpha)
+            hsic_stat, hsic_p = r.statistic, r.p_value
+    moment_stat, moment_df, moment_p = math.nan, 0, math.nan
+    if ctx.test in ("combined", "moment"):
+        moment_stat, moment_df, moment_p = _moment_test(fit, series.shape[1], members)
+    ran = [p for p in (hsic_p, moment_p) if not math.isnan(p)]
+    if not ran:
+        raise ValueError(
+            f"Lag {k}: no test could run (test={ctx.test!r}; the moment test needs an over-identified regression "
+            f"and more blocks than moments). Use test='combined' or 'hsic'."
+        )
+    p_value = min(1.0, len(ran) * min(ran))
+    return LagTest(
+        lag=k, num_pairs=n, num_blocks=num_blocks, p_value=p_value, reject=p_value <= ctx.alpha,
+        hsic_statistic=hsic_stat, hsic_p_value=hsic_p, moment_statistic=moment_stat,
+        moment_df=moment_df, moment_p_value=moment_p,
+    )
+
+
 # ------------------------------------------------------------------------------------- public API
 
 
@@ -507,72 +575,19 @@ def find_valid_iv(
     block_length = _check_int("block_length", block_length, 1)
 
     seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(2 + 2 * max_lag)]
-    eligible = table.step >= history
-    feature_map = KernelFeatureMap.fit(
-        series[eligible], kind=options["method"], num_features=min(options["num_features"], int(eligible.sum())),
-        bandwidth=options["bandwidth"], seed=seeds[0],
+    psi_all = None
+    if test in ("combined", "hsic"):
+        eligible = table.step >= history
+        psi_all = KernelFeatureMap.fit(
+            series[eligible], kind=options["method"], num_features=min(options["num_features"], int(eligible.sum())),
+            bandwidth=options["bandwidth"], seed=seeds[0],
+        )(series)  # instrument features of every row, once: lag k uses rows r - k
+    ctx = _SearchContext(
+        table=table, series=series, history=history, psi_all=psi_all,
+        steps_action=torch.cat([table.observation, table.action], dim=1), series_gram=series.T @ series,
+        regression=regression, test=test, options=options, block_length=block_length, alpha=alpha,
     )
-    need_hsic = test in ("combined", "hsic")
-    psi_all = feature_map(series) if need_hsic else None
-    regression_name = regression if isinstance(regression, str) else repr(regression)
-    steps_action = torch.cat([table.observation, table.action], dim=1)  # [s_t, a_t] per row
-    series_gram = series.T @ series
-
-    tests = []
-    for k in range(1, max_lag + 1):
-        rows = table.lagged_rows(k, history=history)
-        n = int(rows.numel())
-        min_pairs = max(50, 4 * (series.shape[1] + 1))
-        if n < min_pairs:
-            raise ValueError(
-                f"Lag {k} has {n} usable pairs (pairs never cross an episode end or padding and need "
-                f"t >= {k + history}); at least {min_pairs} are needed. Lower max_lag or collect more/longer trajectories."
-            )
-        members = _block_members(table, rows, k + history, block_length)
-        num_blocks = int(members.shape[0])
-        if num_blocks < MIN_BLOCKS:
-            raise ValueError(
-                f"Lag {k}: {n} pairs make only {num_blocks} blocks of {block_length}; the serial-dependence null "
-                f"needs >= {MIN_BLOCKS}. Pass a smaller block_length or use more trajectories."
-            )
-        model = _make_regression(regression, seeds[2 + 2 * k - 2])
-        if type(model) is LinearIVRegression:
-            fit = _lagged_linear_fit(model, table, series, rows, k, history, steps_action, series_gram)
-        else:
-            x, y, z = table.observation[rows], table.action[rows], series[rows - k]
-            fit = model._fit_arrays(x, y, z)
-        residual = fit.residual
-
-        hsic_stat = hsic_p = math.nan
-        if need_hsic:
-            tested = _drop_degenerate_directions(residual)
-            res_map = KernelFeatureMap.fit(
-                tested, kind=options["method"], num_features=min(options["residual_features"], n),
-                bandwidth=options["bandwidth"], seed=seeds[2 + 2 * k - 1],
-            )
-            phi = res_map(tested)
-            if options["null"] == "block":
-                hsic_stat, hsic_p = _serial_hsic(phi, psi_all, rows - k, members)
-            else:
-                r = hsic_test_features(phi, psi_all[rows - k], alpha=alpha)
-                hsic_stat, hsic_p = r.statistic, r.p_value
-        moment_stat, moment_df, moment_p = math.nan, 0, math.nan
-        if test in ("combined", "moment"):
-            moment_stat, moment_df, moment_p = _moment_test(fit, series.shape[1], members)
-        ran = [p for p in (hsic_p, moment_p) if not math.isnan(p)]
-        if not ran:
-            raise ValueError(
-                f"Lag {k}: no test could run (test={test!r}; the moment test needs an over-identified regression "
-                f"and more blocks than moments). Use test='combined' or 'hsic'."
-            )
-        p_value = min(1.0, len(ran) * min(ran))
-        tests.append(
-            LagTest(
-                lag=k, num_pairs=n, num_blocks=num_blocks, p_value=p_value, reject=p_value <= alpha,
-                hsic_statistic=hsic_stat, hsic_p_value=hsic_p, moment_statistic=moment_stat,
-                moment_df=moment_df, moment_p_value=moment_p,
-            )
-        )
+    tests = [_test_lag(ctx, k, regression_seed=seeds[2 * k], feature_seed=seeds[2 * k + 1]) for k in range(1, max_lag + 1)]
     lag = next((t.lag for t in tests if not t.reject), None)
     if lag is None:
         warnings.warn(
@@ -583,6 +598,7 @@ def find_valid_iv(
             stacklevel=2,
         )
     return IVSearchResult(
-        lag=lag, alpha=alpha, tests=tuple(tests), regression=regression_name, instrument=instrument,
+        lag=lag, alpha=alpha, tests=tuple(tests),
+        regression=regression if isinstance(regression, str) else repr(regression), instrument=instrument,
         test=test, block_length=block_length,
     )

@@ -29,11 +29,9 @@ Where it works:
   through ``SerialEnv``/``ParallelEnv``, ``step_mdp`` and partial resets.
 
 Examples:
-    >>> import torch
-    >>> from torchrl.envs import TransformedEnv
     >>> from torchrl.envs.utils import check_env_specs
     >>> from c2l_rl import IVFinder, make_env
-    >>> env = TransformedEnv(make_env("Linear", seed=0), IVFinder(lag=2))
+    >>> env = make_env("Linear", seed=0).append_transform(IVFinder(lag=2))
     >>> check_env_specs(env)
     >>> td = env.rollout(5)
     >>> td["iv_mask"].tolist()

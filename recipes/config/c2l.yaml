@@ -30,7 +30,8 @@ train:
   log_every: 100
 minimax:
   lr: 3.0e-3
-  betas: [0.0, 0.01]
+  betas: [0.0, 0.99]        # with a linear lr decay the optimistic steps converge (Swamy et al.: (0, 0.01), constant)
+  lr_schedule: linear
   bc_coeff: 0.0
   discriminator_penalty: 0.0
 resampling:
