@@ -4,7 +4,7 @@ Usage::
 
     python recipes/collect_demos.py                                   # small confounded Linear set
     python recipes/collect_demos.py --env LunarLanderContinuous --num-trajectories 50 --duration 3
-    python recipes/collect_demos.py --env HalfCheetahBullet --distribution gamma --scale 0.2 --num-envs 2 --parallel true
+    python recipes/collect_demos.py --env HalfCheetahBullet --distribution gamma --num-envs 2 --parallel true
     python recipes/collect_demos.py --env LunarLanderContinuous --duration 2 --weights "[0.1, 8.0]" --scale 0.5
 
 Defaults come from ``recipes/config/collect_demos.yaml`` (the per-env confounding scales

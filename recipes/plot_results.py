@@ -15,8 +15,9 @@ env:
 
 Error bars of accuracies are ±1 binomial standard error ``sqrt(p (1 - p) / n)``. The return
 panel shows the normalised return ``(J - J_random) / (J_expert - J_random)`` for the gym envs and
-the raw return for ``Linear`` (whose random-action return is so low that every policy normalises
-to ~1). ``--tables FILE`` also writes the numbers as Markdown tables.
+the cost ``-J`` on a log axis for ``Linear`` (whose random-action return is so low that every
+policy normalises to ~1, and where an unstable learned gain costs ~1e9). On log axes a band
+whose lower edge ``mean - std`` is not positive is drawn down to ``mean / 10``. ``--tables FILE`` also writes the numbers as Markdown tables.
 
 Usage::
 
@@ -183,7 +184,15 @@ def _finish_accuracy(ax, env, xlabel):
 
 # ----------------------------------------------------------------------------- T2 figures
 def return_key(env: str) -> str:
-    return "J" if env == "Linear" else "J_normalized"
+    """The return metric plotted for ``env`` (see the module docstring)."""
+    return "cost" if env == "Linear" else "J_normalized"
+
+
+def metric_value(row: dict, metric: str):
+    """A row's metric; ``cost`` is ``-J`` (the Linear env's reward is a negative quadratic cost)."""
+    if metric == "cost":
+        return None if row.get("J") is None else -row["J"]
+    return row.get(metric)
 
 
 def policy_curves(rows: list[dict], setting: str, method: str, metric: str):
@@ -195,15 +204,15 @@ def policy_curves(rows: list[dict], setting: str, method: str, metric: str):
         if r.get("status") != "ok":
             failures += 1
             continue
-        by_n[r["num_trajectories"]].append(r.get(metric))
+        by_n[r["num_trajectories"]].append(metric_value(r, metric))
     ns = sorted(by_n)
     stats = [mean_std(by_n[n]) for n in ns]
     return ns, [s[0] for s in stats], [s[1] for s in stats], [len(by_n[n]) for n in ns], failures
 
 
-def _band(ax, ns, means, stds, *, color, label, style="-"):
+def _band(ax, ns, means, stds, *, color, label, style="-", log=False):
     ax.plot(ns, means, style, marker="o", ms=3, color=color, label=label)
-    lo = [m - s for m, s in zip(means, stds)]
+    lo = [m - s if not log or m - s > 0 else m / 10 for m, s in zip(means, stds)]  # a log axis cannot show <= 0
     hi = [m + s for m, s in zip(means, stds)]
     ax.fill_between(ns, lo, hi, color=color, alpha=0.15, lw=0)
 
@@ -228,7 +237,8 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
                     if not ns:
                         continue
                     label = METHOD_LABELS[method] + suffix + (f" ({failures} failed)" if failures else "")
-                    _band(ax, ns, means, stds, color=METHOD_COLORS[method], label=label, style=style)
+                    _band(ax, ns, means, stds, color=METHOD_COLORS[method], label=label, style=style,
+                          log=metric_row == 0 or metric == "cost")
             ax.set_xlabel("trajectories N")
             ax.grid(alpha=0.3)
             if metric_row == 0:
@@ -236,8 +246,11 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
                 ax.set_yscale("log")
                 ax.set_ylabel("action MSE vs expert" + (" (confounded rollouts)" if "confounded" in mse_key else ""),
                               fontsize=8)
+            elif metric == "cost":
+                ax.set_yscale("log")
+                ax.set_ylabel("cost −J (log)", fontsize=8)
             else:
-                ax.set_ylabel("return J" if metric == "J" else "normalised return J", fontsize=8)
+                ax.set_ylabel("normalised return J", fontsize=8)
             ax.legend(fontsize=6)
     title = {"confounded": "T2: confounded demonstrations (d = 3)",
              "unconfounded": "T2: unconfounded demonstrations (no confounder)",
@@ -274,28 +287,28 @@ def iv_table(by_env: dict) -> str:
 
 
 def policy_table(by_env: dict, setting: str, *, mse_key: str) -> str:
-    """Markdown: mean ± std of MSE and return per (env, method, N)."""
+    """Markdown: mean ± std of MSE and return per (env, method, N); Linear adds the gain error."""
     lines = []
     for env in ordered_envs(by_env):
         rows = [r for r in by_env[env] if r["setting"] == setting]
         if not rows:
             continue
         ns = sorted({r["num_trajectories"] for r in rows})
-        jkey = return_key(env)
-        lines += [f"\n**{env}, {setting}** — `{mse_key}` / `{jkey}`, mean ± std over seeds (failed runs)\n",
-                  "| method | " + " | ".join(f"N={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
-        for method in METHOD_ORDER:
-            if not any(r["method"] == method for r in rows):
-                continue
-            cells = []
-            for n in ns:
-                group = [r for r in rows if r["method"] == method and r["num_trajectories"] == n]
-                ok = [r for r in group if r.get("status") == "ok"]
-                m1, s1 = mean_std([r.get(mse_key) for r in ok])
-                m2, s2 = mean_std([r.get(jkey) for r in ok])
-                failed = len(group) - len(ok)
-                cells.append(f"{m1:.3g}±{s1:.2g} / {m2:.3g}±{s2:.2g}" + (f" ({failed})" if failed else ""))
-            lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
+        metrics = [mse_key, return_key(env)] + (["gain_error"] if any("gain_error" in r for r in rows) else [])
+        for metric in metrics:
+            lines += [f"\n**{env}, {setting}: `{metric}`**, mean ± std over seeds (runs that failed)\n",
+                      "| method | " + " | ".join(f"N={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
+            for method in METHOD_ORDER:
+                if not any(r["method"] == method for r in rows):
+                    continue
+                cells = []
+                for n in ns:
+                    group = [r for r in rows if r["method"] == method and r["num_trajectories"] == n]
+                    ok = [r for r in group if r.get("status") == "ok"]
+                    mean, std = mean_std([metric_value(r, metric) for r in ok])
+                    failed = len(group) - len(ok)
+                    cells.append(f"{mean:.3g} ± {std:.2g}" + (f" ({failed})" if failed else ""))
+                lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -1,29 +1,45 @@
 """HSIC independence tests with Gaussian kernels: exact, Nyström, random Fourier features, permutation.
 
-The Hilbert-Schmidt Independence Criterion (HSIC) measures every kind of dependence between two
+The Hilbert-Schmidt Independence Criterion (HSIC) detects any kind of dependence between two
 multivariate samples ``x`` ``[n, dx]`` and ``y`` ``[n, dy]``. Stage I of C2L tests the residual of an
-IV regression against a lagged state with it, at small levels and on tens of thousands of pairs,
-so the tests here are built to be both calibrated in the far tail and linear in ``n``.
+IV regression against a lagged state with it, many times, at small levels and on tens of thousands of
+pairs, so the tests here are built to be calibrated in the far tail and linear in ``n``.
 
 Methods (``hsic_test(..., method=...)``):
 
-* ``"gamma"``: exact Gram-matrix statistic ``(1/n) sum (HKH) * (HLH)`` with the Gamma null
-  approximation of Gretton et al. (2008). O(n^2) time, computed in row blocks (O(n) memory), float64.
-  Refused above :data:`MAX_EXACT_N` rows.
-* ``"nystrom"``: Nyström features ``k(x, Z) K_ZZ^{-1/2}`` on ``m`` random landmark rows ``Z``.
-* ``"rff"``: random Fourier features ``sqrt(2/m) [cos(W x), sin(W x)]``, ``W ~ N(0, I / sigma^2)``
-  (Zhang, Filippi, Gretton, Sejdinovic 2018).
+* ``"nystrom"`` (what ``"auto"`` runs): Nyström features ``k(x, Z) K_ZZ^{-1/2}`` on ``m`` random
+  landmark rows ``Z`` (default 100; landmark-kernel directions with eigenvalue below 1e-6 of the
+  largest are dropped).
+* ``"rff"``: random Fourier features ``sqrt(2/m) [cos(x W), sin(x W)]``, ``W ~ N(0, I / sigma^2)``
+  (Zhang, Filippi, Gretton, Sejdinovic 2018); default m = 500 columns.
   Both feature methods use the statistic ``n ||Phi_c^T Psi_c / n||_F^2`` and its null
-  ``sum_pq lambda_p eta_q z_pq^2`` (``lambda``, ``eta``: eigenvalues of the centred feature
+  ``sum_pq lambda_p eta_q z_pq^2`` (``lambda``, ``eta``: eigenvalues of the two centred feature
   covariances), approximated by ``a + b chi2_nu`` matched to its first three cumulants, which are
-  closed-form in ``tr C^r`` (r = 1, 2, 3) of each side. Linear in ``n``.
-* ``"permutation"``: exact statistic with a permutation null (slow reference; exact level for any ``n``).
-  Refused above :data:`MAX_PERMUTATION_N` rows.
-* ``"auto"``: ``"gamma"`` for ``n <= AUTO_EXACT_MAX_N`` and ``alpha >= 0.01``, else ``"nystrom"``.
+  closed-form in ``tr C^r`` (r = 1, 2, 3) of each side. Cost O(n m^2), linear in ``n``.
+* ``"gamma"``: exact Gram-matrix statistic ``(1/n) sum (HKH) * (HLH)`` with the Gamma null
+  approximation of Gretton et al. (2008). O(n^2) time, float64, in row blocks (O(n) memory);
+  refused above :data:`MAX_EXACT_N` rows.
+* ``"permutation"``: exact statistic against random permutations of ``y`` (slow reference, exact
+  level at any ``n``); refused above :data:`MAX_PERMUTATION_N` rows.
+* ``"auto"``: ``"nystrom"`` at every ``n``. Measured here (independent non-Gaussian x [n, 3] and
+  y [n, 2]; rejection rates at nominal 0.05 / 0.01 / 0.001):
+
+  ============================  ======================  =======================
+  n (repetitions)               nystrom, m = 100        gamma (exact)
+  ============================  ======================  =======================
+  100 (3000)                    0.052 / 0.008 / 0.0007  0.066 / 0.018 / 0.0037
+  500 (6000 / 4000)             0.050 / 0.010 / 0.0012  0.056 / 0.017 / 0.0035
+  2000 (6000 / 1500)            0.050 / 0.009 / 0.0018  0.059 / 0.015 / 0.0027
+  ============================  ======================  =======================
+
+  The Gamma null is liberal, worst in the tail that Stage I uses; at equal true level Nyström's
+  power matched the exact test's (n = 1000, y0 = c (x0^2 - 1) + noise, dx = 8: 0.54 vs 0.55),
+  at nominal levels it is 0.02 lower in 2-d alternatives and 0.06-0.08 lower at dx = 8 (0.04
+  with m = 200), and it costs O(n) instead of O(n^2).
 
 Every input column is z-scored first (constant columns become 0) and each variable gets one Gaussian
-width, by default the median pairwise distance of its z-scored rows (on a random subsample of at most
-:data:`MEDIAN_SUBSAMPLE` rows).
+width, by default the (lower) median pairwise distance of its z-scored rows, on a random subsample of
+at most :data:`MEDIAN_SUBSAMPLE` rows.
 
 Fast paths for many tests: :func:`hsic_test_many` tests one ``x`` against many ``y`` sharing ``x``'s
 features; :class:`KernelFeatureMap` + :func:`hsic_test_features` let a caller compute features once
@@ -52,7 +68,6 @@ import torch
 from scipy import stats as _sps
 
 __all__ = [
-    "AUTO_EXACT_MAX_N",
     "DEFAULT_NUM_FEATURES",
     "HSICResult",
     "KernelFeatureMap",
@@ -71,14 +86,10 @@ Bandwidth = Union[str, float, Sequence[float]]
 METHODS: tuple[str, ...] = ("auto", "gamma", "nystrom", "rff", "permutation")
 #: Fewest samples any test accepts (the Gamma moments need n > 5; asymptotics need more).
 MIN_SAMPLES = 20
-#: Largest n for the exact Gamma test (O(n^2) time: about 10 s at this size on one thread).
+#: Largest n for the exact Gamma test (O(n^2) time: about 15-20 s at this size on one thread).
 MAX_EXACT_N = 20_000
-#: Largest n for the permutation test (two n x n float64 Gram matrices are held in memory).
+#: Largest n for the permutation test (it holds two n x n Gram matrices; 500 permutations of n = 5000 take minutes).
 MAX_PERMUTATION_N = 5_000
-#: ``"auto"`` uses the exact test up to this n (when ``alpha >= AUTO_EXACT_MIN_ALPHA``).
-AUTO_EXACT_MAX_N = 2_000
-#: Below this level the Gamma null is liberal (true level ~1.3x nominal at 0.01), so ``"auto"`` uses Nyström.
-AUTO_EXACT_MIN_ALPHA = 0.01
 #: Default ``num_features``: landmarks for Nyström, feature columns (cos and sin) for RFF.
 DEFAULT_NUM_FEATURES: dict[str, int] = {"nystrom": 100, "rff": 500}
 #: Rows used by the median-heuristic bandwidth.
@@ -164,6 +175,8 @@ def _as_matrix(name: str, data: ArrayLike) -> torch.Tensor:
     if t.shape[1] == 0:
         raise ValueError(f"{name} has shape {tuple(t.shape)}: it needs at least one column.")
     t = t.to(torch.float64)
+    if math.isfinite(float(t.sum())):  # a NaN/inf entry makes the sum NaN/inf (a finite sum proves all finite)
+        return t
     finite = torch.isfinite(t)
     if not bool(finite.all()):
         bad_rows = (~finite).any(dim=1).nonzero().flatten()
@@ -244,18 +257,18 @@ def _generator(seed: int) -> torch.Generator:
 def _zscore_params(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Column means and scales; constant columns get an infinite scale (they map to 0)."""
     mean = t.mean(dim=0)
-    std = t.std(dim=0, correction=0)
+    dev = t - mean
+    std = (dev * dev).mean(dim=0).sqrt_()  # two passes: exact, and much faster than Tensor.std over dim 0
     constant = std <= 1e-12 * (1.0 + mean.abs())
     return mean, torch.where(constant, torch.full_like(std, math.inf), std)
 
 
-def _median_bandwidth(z: torch.Tensor, generator: torch.Generator) -> float:
-    """Median pairwise Euclidean distance of (a random subsample of at most MEDIAN_SUBSAMPLE) rows of ``z``."""
-    n = z.shape[0]
+def _median_bandwidth(t: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor, generator: torch.Generator) -> float:
+    """Median pairwise distance of the z-scored rows of ``t`` (a random subsample of at most MEDIAN_SUBSAMPLE)."""
+    n = t.shape[0]
     if n > MEDIAN_SUBSAMPLE:
-        rows = torch.randperm(n, generator=generator)[:MEDIAN_SUBSAMPLE].to(z.device)
-        z = z[rows]
-    z = z.to(device="cpu", dtype=torch.float64)
+        t = t[torch.randperm(n, generator=generator)[:MEDIAN_SUBSAMPLE].to(t.device)]
+    z = ((t - mean) / scale).to(device="cpu", dtype=torch.float64)
     m = z.shape[0]
     norms = (z * z).sum(dim=1)
     sq = torch.addmm(norms[None, :], z, z.T, alpha=-2.0).add_(norms[:, None]).clamp_(min=0.0)
@@ -276,10 +289,15 @@ def _median_bandwidth(z: torch.Tensor, generator: torch.Generator) -> float:
 
 
 def _gaussian_gram(a: torch.Tensor, b: torch.Tensor, bandwidth: float) -> torch.Tensor:
-    """``exp(-||a_i - b_j||^2 / (2 bandwidth^2))`` as an ``[len(a), len(b)]`` matrix."""
-    sq = torch.addmm((b * b).sum(dim=1)[None, :], a, b.T, alpha=-2.0)
-    sq.add_((a * a).sum(dim=1, keepdim=True))
-    return sq.clamp_(min=0.0).mul_(-0.5 / bandwidth**2).exp_()
+    """``exp(-||a_i - b_j||^2 / (2 bandwidth^2))`` as an ``[len(a), len(b)]`` matrix.
+
+    Built as ``exp((a.b - |a|^2/2 - |b|^2/2) / bandwidth^2)`` in three passes over the output; rounding
+    can leave an exponent a hair above 0 (a value of 1 + 1e-7 at most), which is harmless.
+    """
+    scale = 1.0 / bandwidth**2
+    half_b = (b * b).sum(dim=1).mul_(-0.5 * scale)
+    half_a = (a * a).sum(dim=1, keepdim=True).mul_(-0.5 * scale)
+    return torch.addmm(half_b[None, :], a, b.T, alpha=scale).add_(half_a).exp_()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -321,7 +339,8 @@ class KernelFeatureMap:
         self.scale = scale
         self.bandwidth = float(bandwidth)
         self._basis = basis  # float32 landmarks [m, d] (Nyström) or frequencies [d, m/2] (RFF)
-        self._projection = projection  # float32 K_ZZ^{-1/2} factor [m, r] (Nyström) or None
+        self._projection = projection  # float64 K_ZZ^{-1/2} factor [m, r] (Nyström) or None
+        self._projection32 = None if projection is None else projection.float()
 
     @classmethod
     def fit(
@@ -363,17 +382,14 @@ class KernelFeatureMap:
             )
         generator = _generator(_spawn_seeds(seed, 1)[0])
         mean, scale = _zscore_params(t)
-        z = (t - mean) / scale
-        width = _median_bandwidth(z, generator) if bandwidth == "median" else float(bandwidth)
+        width = _median_bandwidth(t, mean, scale, generator) if bandwidth == "median" else float(bandwidth)
         if kind == "nystrom":
             rows = torch.randperm(n, generator=generator)[:num_features].to(t.device)
-            landmarks = z[rows]
+            landmarks = (t[rows] - mean) / scale
             eigval, eigvec = torch.linalg.eigh(_gaussian_gram(landmarks, landmarks, width))
             keep = eigval > _NYSTROM_RCOND * eigval[-1]
             projection = eigvec[:, keep] / eigval[keep].sqrt()
-            return cls(
-                kind=kind, mean=mean, scale=scale, bandwidth=width, basis=landmarks.float(), projection=projection.float()
-            )
+            return cls(kind=kind, mean=mean, scale=scale, bandwidth=width, basis=landmarks.float(), projection=projection)
         freq = torch.randn(t.shape[1], num_features // 2, generator=generator, dtype=torch.float64).to(t.device)
         return cls(kind=kind, mean=mean, scale=scale, bandwidth=width, basis=(freq / width).float(), projection=None)
 
@@ -394,15 +410,33 @@ class KernelFeatureMap:
         """Number of columns of the data the map was fitted on."""
         return int(self.mean.shape[0])
 
+    def _standardise(self, t: torch.Tensor) -> torch.Tensor:
+        return (t - self.mean).float().div_(self.scale.float())
+
     def _features(self, t: torch.Tensor) -> torch.Tensor:
         """Features of validated float64 rows ``t``, float32 ``[n, num_features]``."""
-        z = ((t - self.mean) / self.scale).float()
+        z = self._standardise(t)
         if self.kind == "nystrom":
-            # Projecting in float32 keeps the covariance accurate to ~1e-7; forming the covariance of the
-            # kernel columns first and projecting it after amplifies its rounding by |K_ZZ^{-1/2}|^2.
-            return _gaussian_gram(z, self._basis, self.bandwidth) @ self._projection
+            return _gaussian_gram(z, self._basis, self.bandwidth) @ self._projection32
         proj = z @ self._basis
         return torch.cat([torch.cos(proj), torch.sin(proj)], dim=1).mul_(math.sqrt(1.0 / proj.shape[1]))
+
+    def _factored_features(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(A, P)`` with features ``A @ P`` (``P`` None: ``A`` are the features), whichever is cheaper.
+
+        For Nyström with (nearly) full rank r = m, the test never forms ``k(x, Z) K_ZZ^{-1/2}``: it
+        projects the m x m covariances instead (3 instead of 5 n-by-m products). Float32 rounding of
+        those covariances, amplified by the projection, leaves relative errors of at most ~3e-4 in the
+        statistic and traces (measured), far below the spread of the null. When r < 0.62 m (low-dim data)
+        projecting the rows first is cheaper, and exact to float32.
+        """
+        if self.kind != "nystrom":
+            return self._features(t), None
+        m, r = self._projection.shape
+        kernel = _gaussian_gram(self._standardise(t), self._basis, self.bandwidth)
+        if r * (m + r) < m * m:
+            return kernel @ self._projection32, None
+        return kernel, self._projection
 
     def __call__(self, data: ArrayLike) -> torch.Tensor:
         """Features ``[n, num_features]`` (float32) of ``data`` ``[n]`` or ``[n, d]``."""
@@ -414,26 +448,34 @@ class KernelFeatureMap:
 
 @dataclass
 class _CentredFeatures:
-    """Column-centred features and the power traces of their covariance."""
+    """Column-centred features ``A`` (times an optional projection ``P``) and their covariance's power traces."""
 
-    features: torch.Tensor  # [n, r], columns centred
-    traces: tuple[float, float, float]  # tr C, tr C^2, tr C^3 of C = features^T features / n
+    matrix: torch.Tensor  # A [n, p], columns centred
+    projection: torch.Tensor | None  # P [p, r] float64, or None (features are A)
+    traces: tuple[float, float, float]  # tr C, tr C^2, tr C^3 of C = P^T A^T A P / n
 
 
-def _centre(features: torch.Tensor, *, inplace: bool = False) -> _CentredFeatures:
-    n = features.shape[0]
-    mean = features.mean(dim=0, keepdim=True)
-    features = features.sub_(mean) if inplace else features - mean
-    cov = (features.T @ features).double() / n
+def _centre(parts: tuple[torch.Tensor, torch.Tensor | None], *, inplace: bool = False) -> _CentredFeatures:
+    matrix, projection = parts
+    n = matrix.shape[0]
+    mean = matrix.mean(dim=0, keepdim=True)
+    matrix = matrix.sub_(mean) if inplace else matrix - mean
+    cov = (matrix.T @ matrix).double() / n
+    if projection is not None:
+        cov = projection.T @ cov @ projection
     cov2 = cov @ cov
     traces = (float(torch.diagonal(cov).sum()), float((cov * cov).sum()), float((cov2 * cov).sum()))
-    return _CentredFeatures(features, traces)
+    return _CentredFeatures(matrix, projection, traces)
 
 
 def _cross_statistic(fx: _CentredFeatures, fy: _CentredFeatures) -> float:
     """``n ||C_xy||_F^2`` with ``C_xy = Phi_c^T Psi_c / n``."""
-    n = fx.features.shape[0]
-    cross = (fx.features.T @ fy.features).double() / n
+    n = fx.matrix.shape[0]
+    cross = (fx.matrix.T @ fy.matrix).double() / n
+    if fx.projection is not None:
+        cross = fx.projection.T @ cross
+    if fy.projection is not None:
+        cross = cross @ fy.projection
     return n * float((cross * cross).sum())
 
 
@@ -541,15 +583,15 @@ def _exact_permutation(
 # --------------------------------------------------------------------------------------------------
 
 
-def _resolve_method(method: str, n: int, alpha: float) -> str:
+def _resolve_method(method: str, n: int) -> str:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}.")
-    if method == "auto":
-        return "gamma" if n <= AUTO_EXACT_MAX_N and alpha >= AUTO_EXACT_MIN_ALPHA else "nystrom"
+    if method == "auto":  # at every n: see the module docstring for the measurements behind this
+        return "nystrom"
     if method == "gamma" and n > MAX_EXACT_N:
         raise ValueError(
             f"method='gamma' costs O(n^2) and is limited to n <= {MAX_EXACT_N}; got n={n}. "
-            "Use method='nystrom' (linear in n, same power) or 'auto'."
+            "Use method='nystrom' (linear in n) or 'auto'."
         )
     if method == "permutation" and n > MAX_PERMUTATION_N:
         raise ValueError(
@@ -575,7 +617,8 @@ def hsic_test(
     Args:
         x: samples ``[n]`` or ``[n, dx]`` (torch tensor or numpy array).
         y: paired samples ``[n]`` or ``[n, dy]``.
-        method: ``"auto"``, ``"gamma"``, ``"nystrom"``, ``"rff"`` or ``"permutation"`` (module docstring).
+        method: ``"auto"`` (= ``"nystrom"``), ``"nystrom"``, ``"rff"``, ``"gamma"`` or ``"permutation"``
+            (see the module docstring).
         alpha: level; ``reject`` is ``p_value <= alpha``.
         num_features: Nyström landmarks (default 100, capped at ``n``) or RFF columns (default 500, even).
         bandwidth: ``"median"`` (median pairwise distance of the z-scored rows, per variable), a positive
@@ -645,16 +688,16 @@ def hsic_test_many(
     bw_x, bw_y = _check_bandwidths(bandwidth)
     _check_seed(seed)
     n = x_mat.shape[0]
-    method = _resolve_method(method, n, alpha)
+    method = _resolve_method(method, n)
     seeds = _spawn_seeds(seed, 2 + len(y_mats))  # x, permutations, then one per y
 
     if method in ("nystrom", "rff"):
         fx_map = KernelFeatureMap._fit(x_mat, kind=method, num_features=num_features, bandwidth=bw_x, seed=seeds[0])
-        fx = _centre(fx_map._features(x_mat), inplace=True)
+        fx = _centre(fx_map._factored_features(x_mat), inplace=True)
         results = []
         for y_mat, y_seed in zip(y_mats, seeds[2:]):
             fy_map = KernelFeatureMap._fit(y_mat, kind=method, num_features=num_features, bandwidth=bw_y, seed=y_seed)
-            fy = _centre(fy_map._features(y_mat), inplace=True)
+            fy = _centre(fy_map._factored_features(y_mat), inplace=True)
             stat = _cross_statistic(fx, fy)
             p_value, null_mean, null_var = _three_cumulant_result(stat, fx, fy, n)
             results.append(
@@ -670,12 +713,14 @@ def hsic_test_many(
         raise ValueError(f"num_features applies to 'nystrom'/'rff' only; method={method!r} uses exact Gram matrices.")
     if method == "permutation":
         num_permutations = _check_positive_int("num_permutations", num_permutations)
-    zx = (x_mat - x_mat.mean(0)) / _zscore_params(x_mat)[1]
-    sx = _median_bandwidth(zx, _generator(seeds[0])) if bw_x == "median" else bw_x
+    mean_x, scale_x = _zscore_params(x_mat)
+    zx = (x_mat - mean_x) / scale_x
+    sx = _median_bandwidth(x_mat, mean_x, scale_x, _generator(seeds[0])) if bw_x == "median" else bw_x
     results = []
     for y_mat, y_seed in zip(y_mats, seeds[2:]):
-        zy = (y_mat - y_mat.mean(0)) / _zscore_params(y_mat)[1]
-        sy = _median_bandwidth(zy, _generator(y_seed)) if bw_y == "median" else bw_y
+        mean_y, scale_y = _zscore_params(y_mat)
+        zy = (y_mat - mean_y) / scale_y
+        sy = _median_bandwidth(y_mat, mean_y, scale_y, _generator(y_seed)) if bw_y == "median" else bw_y
         if method == "gamma":
             stat, p_value, null_mean, null_var = _exact_gamma(zx, zy, sx, sy)
             n_perm = None
@@ -727,8 +772,8 @@ def hsic_test_features(phi: ArrayLike, psi: ArrayLike, *, alpha: float = 0.05) -
     _check_lengths(phi_t, psi_t, "psi", "phi")
     n = phi_t.shape[0]
     dtype = torch.promote_types(phi_t.dtype, psi_t.dtype)
-    fx = _centre(phi_t.to(dtype))
-    fy = _centre(psi_t.to(device=phi_t.device, dtype=dtype))
+    fx = _centre((phi_t.to(dtype), None))
+    fy = _centre((psi_t.to(device=phi_t.device, dtype=dtype), None))
     stat = _cross_statistic(fx, fy)
     p_value, null_mean, null_var = _three_cumulant_result(stat, fx, fy, n)
     return HSICResult(

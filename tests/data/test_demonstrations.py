@@ -228,10 +228,9 @@ def test_lunar_lander_demonstrations_record_clipped_actions_and_sim_state():
         make_env("LunarLanderContinuous")
     except ImportError as err:  # pragma: no cover - envs not installed
         pytest.skip(str(err))
-    policy = EXPERT_LL = ConstantPolicy([0.2, 0.9])
+    policy = ConstantPolicy([0.2, 0.9])  # near the upper bound: the noise clips often
     data = collect_demonstrations("LunarLanderContinuous", policy, 2, max_steps=60, seed=0,
                                   confounding=dict(duration=2, scale=0.5))
-    assert EXPERT_LL is policy
     real = data[data["collector", "mask"]]
     assert real["sim_state"].dtype == torch.float64
     assert torch.equal(real["executed_action"], real["action"].clamp(-1.0, 1.0))

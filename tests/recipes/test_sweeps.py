@@ -107,7 +107,7 @@ def test_policy_sweep_and_plots(tmp_path):
         assert (tmp_path / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     tables = (tmp_path / "tables.md").read_text()
     assert "| 3 | normal | 50 | 100% (1) | 100% (1) |" in tables
-    assert f"{bc['mse_confounded']:.3g}±0" in tables
+    assert f"| BC | {bc['mse_confounded']:.3g} ± 0 |" in tables
 
 
 # ----------------------------------------------------------------------------- helpers, in-process

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from c2l_rl import ConfoundingNoise, make_env
@@ -121,7 +121,6 @@ def test_rollout_records_keys_at_root(break_when_any_done):
 
 def test_env_step_records_and_base_env_executes_clipped_action():
     base = BoundedLinearEnv(noise_scale=0.0, seed=0)
-    cn = ConfoundingNoise(2, scale=0.4, seed=1)
     env = confounded(base, duration=2, scale=0.4, seed=1)
     cn = env.transform
     td = env.reset()
