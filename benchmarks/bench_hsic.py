@@ -91,7 +91,7 @@ def main() -> None:
         for label, max_n, fn in _cases(x, y, ys, psi_all):
             if max_n is not None and n > max_n:
                 continue
-            slow = label.startswith(("gamma", "permutation")) and n >= 5_000
+            slow = label.startswith("permutation") or (label.startswith("gamma") and n >= 5_000)
             if not slow:
                 fn()  # warm-up (allocations, lazy imports)
             seconds, cpu_seconds = _best_times(fn, 1 if slow else args.repeats)
@@ -101,7 +101,7 @@ def main() -> None:
             cpu.setdefault(label, {})[n] = cpu_seconds
             print(f"  {label:32s} n={n:>7d}: {seconds * 1e3:10.2f} ms wall, {cpu_seconds * 1e3:10.2f} ms cpu", flush=True)
 
-    setting = f"{args.threads} thread(s); dx={DX}, dy={DY}; best of {args.repeats} (1 for exact at n>=5k)"
+    setting = f"{args.threads} thread(s); dx={DX}, dy={DY}; best of {args.repeats} (1 for permutation, gamma at n>=5k)"
     _print_table(f"wall-clock seconds per test ({setting})", wall, args.sizes, wall["nystrom m=100"][args.sizes[0]])
     _print_table(f"CPU seconds per test ({setting})", cpu, args.sizes, cpu["nystrom m=100"][args.sizes[0]])
 

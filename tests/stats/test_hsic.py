@@ -121,10 +121,8 @@ def test_many_equals_single_tests(method):
     rng = np.random.default_rng(4)
     x, y0 = _nonlinear_pair(rng, 400, strength=0.5)
     ys = [y0, rng.standard_normal((400, 3)), rng.standard_normal(400)]
-    many = hsic_test_many(x, ys, method=method, num_permutations=50, seed=5) if method == "permutation" else (
-        hsic_test_many(x, ys, method=method, seed=5)
-    )
     kwargs = {"num_permutations": 50} if method == "permutation" else {}
+    many = hsic_test_many(x, ys, method=method, seed=5, **kwargs)
     assert many[0] == hsic_test(x, y0, method=method, seed=5, **kwargs)
     assert [r.method for r in many] == [method] * 3
     assert many[0].reject and not many[1].reject
@@ -222,18 +220,20 @@ def _null_p_values(method: str, n: int, reps: int, seed: int, **kwargs) -> np.nd
 
 
 @pytest.mark.parametrize(
-    "method, n, reps, kwargs",
+    "method, n, reps, seed, kwargs",
     [
-        ("nystrom", 2000, 400, {}),
-        # For time: RFF with 200 columns (500, the default, measured 0.052 over 3000 reps), exact gamma
-        # at n=1000 and permutation at n=200 (both O(n^2) per test; the permutation test is exact at any n).
-        ("rff", 2000, 300, {"num_features": 200}),
-        ("gamma", 1000, 300, {}),
-        ("permutation", 200, 300, {"num_permutations": 200}),
+        ("nystrom", 2000, 800, 101, {}),
+        # For time: RFF with 200 columns (the default 500 measured 0.052 over 3000 reps at n=2000), and
+        # the O(n^2) exact methods at smaller n: gamma at n=500 (it measured 0.059 at n=2000 over 1500
+        # reps: liberal), permutation at n=200 (exact at any n by construction).
+        ("rff", 2000, 600, 102, {"num_features": 200}),
+        ("gamma", 500, 1000, 103, {}),
+        ("permutation", 200, 600, 104, {"num_permutations": 200}),
     ],
 )
-def test_level_at_alpha_005(method, n, reps, kwargs):
-    p_values = _null_p_values(method, n, reps, seed=100, **kwargs)
+def test_level_at_alpha_005(method, n, reps, seed, kwargs):
+    # 600-1000 repetitions: the band [0.03, 0.07] is about +-2.5 standard errors of the rate
+    p_values = _null_p_values(method, n, reps, seed=seed, **kwargs)
     rate = float((p_values <= 0.05).mean())
     assert 0.03 <= rate <= 0.07, f"{method}: rejection rate {rate:.3f} under independence at alpha=0.05"
     if method != "permutation":  # permutation p-values are discrete (multiples of 1/201) and exact anyway
@@ -267,7 +267,7 @@ def test_nystrom_power_matches_exact(make_pair):
 @pytest.mark.parametrize("method", ["gamma", "nystrom", "rff", "permutation"])
 def test_same_seed_same_result(method):
     rng = np.random.default_rng(8)
-    x, y = _independent_pair(rng, 1500)  # n > 1000: the median subsample is random too
+    x, y = _independent_pair(rng, 1500)  # n > 500: the median subsample is random too
     kwargs = {"num_permutations": 30} if method == "permutation" else {}
     first = hsic_test(x, y, method=method, seed=123, **kwargs)
     assert hsic_test(x, y, method=method, seed=123, **kwargs) == first
