@@ -38,6 +38,10 @@ _EXPORTS: dict[str, str] = {
     "save_demonstrations": "c2l_rl.data.demonstrations",
     "load_demonstrations": "c2l_rl.data.demonstrations",
     "summarize_demonstrations": "c2l_rl.data.demonstrations",
+    "format_summary": "c2l_rl.data.demonstrations",
+    "load_demonstration_metadata": "c2l_rl.data.demonstrations",
+    "noise_autocorrelation": "c2l_rl.data.demonstrations",
+    "make_confounded_env": "c2l_rl.data.demonstrations",
     "resample_from_iv": "c2l_rl.data.resampling",
     "usable_iv_steps": "c2l_rl.data.resampling",
     # stats (Stage I)
