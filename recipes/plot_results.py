@@ -77,10 +77,15 @@ def load_sweep(results: Path, sweep: str, profile: str) -> dict[str, list[dict]]
     for row in load_rows(Path(results) / sweep / profile):
         by_env[row["env"]].append(row)
     for env, rows in by_env.items():
-        hashes = {r["settings_hash"] for r in rows}
-        if len(hashes) > 1:
-            warnings.warn(f"{sweep}/{profile}/{env}: rows from {len(hashes)} different settings are mixed "
-                          f"({sorted(hashes)}); re-run the sweep or use a separate tag.", stacklevel=2)
+        by_group = defaultdict(set)  # T2 settings differ by design (their noise); T1 studies share one
+        for r in rows:
+            by_group[r.get("setting", "")].add(r["settings_hash"])
+        for group, hashes in by_group.items():
+            if len(hashes) > 1:
+                where = f"{sweep}/{profile}/{env}" + (f" setting={group}" if group else "")
+                warnings.warn(f"{where}: rows from {len(hashes)} different settings are mixed ({sorted(hashes)}), "
+                              "e.g. a retrained expert or a changed option; re-run the sweep or use a separate tag.",
+                              stacklevel=2)
     return dict(by_env)
 
 
@@ -296,7 +301,7 @@ def policy_table(by_env: dict, setting: str, *, mse_key: str) -> str:
         ns = sorted({r["num_trajectories"] for r in rows})
         metrics = [mse_key, return_key(env)] + (["gain_error"] if any("gain_error" in r for r in rows) else [])
         for metric in metrics:
-            lines += [f"\n**{env}, {setting}: `{metric}`**, mean ± std over seeds (runs that failed)\n",
+            lines += [f"\n**{env}, {setting}: `{metric}`**, mean ± std over the seeds that ran (failed runs: diverged or no instrument)\n",
                       "| method | " + " | ".join(f"N={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
             for method in METHOD_ORDER:
                 if not any(r["method"] == method for r in rows):
@@ -307,8 +312,19 @@ def policy_table(by_env: dict, setting: str, *, mse_key: str) -> str:
                     ok = [r for r in group if r.get("status") == "ok"]
                     mean, std = mean_std([metric_value(r, metric) for r in ok])
                     failed = len(group) - len(ok)
-                    cells.append(f"{mean:.3g} ± {std:.2g}" + (f" ({failed})" if failed else ""))
+                    text = "–" if math.isnan(mean) else f"{mean:.3g} ± {std:.2g}"
+                    cells.append(text + (f" ({failed} failed)" if failed else ""))
                 lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
+        lags = []
+        for n in ns:
+            found = sorted({(r["seed"], r.get("stage1_lag")) for r in rows
+                            if r["method"] in ("c2l", "c2l_star") and r["num_trajectories"] == n and "stage1_lag" in r})
+            counts = defaultdict(int)
+            for _, lag in found:
+                counts[lag] += 1
+            lags.append(", ".join(f"k={k}: {c}" for k, c in sorted(counts.items(), key=lambda kv: str(kv[0]))) or "–")
+        if any(x != "–" for x in lags):
+            lines += ["", "Stage I lag used by C2L / C2L* (seeds): " + "; ".join(f"N={n}: {x}" for n, x in zip(ns, lags))]
     return "\n".join(lines)
 
 

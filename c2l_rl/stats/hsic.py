@@ -742,9 +742,9 @@ def hsic_test_many(
 def _as_features(name: str, data: ArrayLike) -> torch.Tensor:
     t = data.detach() if isinstance(data, torch.Tensor) else None
     if t is None or t.dtype not in (torch.float32, torch.float64) or t.ndim != 2:
-        t = _as_matrix(name, data).float()  # validates and explains
-    elif not bool(torch.isfinite(t).all()):
-        _as_matrix(name, t)  # raises the NaN/inf message
+        return _as_matrix(name, data).float()  # validates and explains
+    if not math.isfinite(float(t.sum())):
+        _as_matrix(name, t)  # raises the NaN/inf message (or passes when only the sum overflowed)
     return t
 
 
