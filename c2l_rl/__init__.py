@@ -47,6 +47,9 @@ _EXPORTS: dict[str, str] = {
     # stats (Stage I)
     "hsic_test": "c2l_rl.stats.hsic",
     "HSICResult": "c2l_rl.stats.hsic",
+    "hsic_test_many": "c2l_rl.stats.hsic",
+    "hsic_test_features": "c2l_rl.stats.hsic",
+    "KernelFeatureMap": "c2l_rl.stats.hsic",
     "LinearIVRegression": "c2l_rl.stats.iv_regression",
     "NonlinearIVRegression": "c2l_rl.stats.iv_regression",
     "find_valid_iv": "c2l_rl.stats.ab_criterion",

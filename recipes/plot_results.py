@@ -231,7 +231,7 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
     fig, axes = _panels(len(envs), rows=2, width=3.8, height=3.0)
     styles = [(setting, "-", "")]
     if compare_setting:
-        styles.append((compare_setting, "--", " (d=3, 'New')"))
+        styles = [(setting, "-", " (d=2)"), (compare_setting, "--", " (d=3, 'New')")]
     for col, env in enumerate(envs):
         rows = by_env[env]
         for metric_row, metric in enumerate((mse_key, return_key(env))):
@@ -260,7 +260,7 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
     title = {"confounded": "T2: confounded demonstrations (d = 3)",
              "unconfounded": "T2: unconfounded demonstrations (no confounder)",
              "tcn2": "Introduction figure: 2-TCN (solid) vs 3-TCN (dashed) demonstrations"}.get(setting, setting)
-    fig.suptitle(title + " — mean ± 1 std over seeds", fontsize=10)
+    fig.suptitle(title + "\nmean ± 1 std over seeds", fontsize=10)
     return _save(fig, out)
 
 
