@@ -142,7 +142,8 @@ def plot_iv_trajectories(by_env: dict, out: Path) -> Path | None:
 
 
 def plot_iv_durations(by_env: dict, out: Path) -> Path | None:
-    envs = ordered_envs(by_env)
+    envs = [e for e in ordered_envs(by_env)
+            if any(d >= 4 for (d, _, _) in iv_cells(by_env[e], distribution="normal", num_trajectories=50))]
     if not envs:
         return None
     fig, axes = _panels(len(envs))
@@ -158,7 +159,8 @@ def plot_iv_durations(by_env: dict, out: Path) -> Path | None:
 
 
 def plot_iv_distributions(by_env: dict, out: Path) -> Path | None:
-    envs = ordered_envs(by_env)
+    envs = [e for e in ordered_envs(by_env)
+            if any(d != "normal" for (_, d, _) in iv_cells(by_env[e], duration=3, num_trajectories=50))]
     if not envs:
         return None
     fig, axes = _panels(len(envs), width=4.2)
@@ -249,7 +251,7 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
             if metric_row == 0:
                 ax.set_title(env, fontsize=9)
                 ax.set_yscale("log")
-                ax.set_ylabel("action MSE vs expert" + (" (confounded rollouts)" if "confounded" in mse_key else ""),
+                ax.set_ylabel("action MSE vs expert" + (" (demo-noise states)" if "confounded" in mse_key else " (clean states)"),
                               fontsize=8)
             elif metric == "cost":
                 ax.set_yscale("log")

@@ -1,7 +1,9 @@
 """The T1 / T2 sweep recipes: Hydra multirun cells write rows, re-runs skip them, plots are drawn.
 
 The sweeps run as real ``python recipes/sweep_*.py -m ...`` subprocesses on the Linear env with
-tiny cells (short episodes, a few training steps), through the joblib launcher.
+tiny cells (short episodes, a few training steps): the first T1 run through the joblib launcher
+(two jobs at once sharing one dataset), the others through Hydra's basic launcher (in-process,
+cheaper to start).
 """
 from __future__ import annotations
 
@@ -75,7 +77,8 @@ def test_iv_rerun_skips_finished_cells(iv_sweep):
 def test_policy_sweep_and_plots(tmp_path):
     out = run_sweep("sweep_policy.py", tmp_path, "env=Linear", "setting=confounded", "method=bc,c2l",
                     "num_trajectories=10", "hydra.sweeper.params.seed=0", "max_trajectories=10",
-                    "max_steps_cap=60", "train.steps=60", "eval_episodes=1", "max_lag=3")
+                    "max_steps_cap=60", "train.steps=60", "eval_episodes=1", "max_lag=3",
+                    "hydra/launcher=basic")  # sequential in-process; the T1 test covers joblib
     rows = rows_in(tmp_path / "results" / "policy" / "quick" / "Linear")
     assert sorted(rows) == ["confounded_bc_N10_seed0", "confounded_c2l_N10_seed0"]
     bc, c2l = rows["confounded_bc_N10_seed0"], rows["confounded_c2l_N10_seed0"]
@@ -94,10 +97,12 @@ def test_policy_sweep_and_plots(tmp_path):
 
     import plot_results
 
-    # Put a T1 row next to the T2 rows so that every figure kind is drawn.
-    iv_row = {"sweep": "iv", "env": "Linear", "duration": 3, "distribution": "normal", "num_trajectories": 50,
-              "rep": 0, "lag": 2, "exact": True, "valid": True, "settings_hash": "x", "wall_s": 1.0}
-    sweep_utils.write_json_atomic(tmp_path / "results" / "iv" / "quick" / "Linear" / "cell.json", iv_row)
+    # Put T1 rows next to the T2 rows so that every figure kind is drawn.
+    for d, dist, lag in ((3, "normal", 2), (4, "normal", 4), (3, "laplace", None)):
+        iv_row = {"sweep": "iv", "env": "Linear", "duration": d, "distribution": dist, "num_trajectories": 50,
+                  "rep": 0, "lag": lag, "exact": lag == d - 1, "valid": lag is not None and lag >= d - 1,
+                  "settings_hash": "x", "wall_s": 1.0}
+        sweep_utils.write_json_atomic(tmp_path / "results" / "iv" / "quick" / "Linear" / f"{d}{dist}.json", iv_row)
     written = plot_results.main(["--results", str(tmp_path / "results"), "--profile", "quick",
                                  "--out", str(tmp_path / "figures"), "--tables", str(tmp_path / "tables.md")])
     pngs = sorted(p.name for p in written if p.suffix == ".png")
@@ -107,6 +112,7 @@ def test_policy_sweep_and_plots(tmp_path):
         assert (tmp_path / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     tables = (tmp_path / "tables.md").read_text()
     assert "| 3 | normal | 50 | 100% (1) | 100% (1) |" in tables
+    assert "| 4 | normal | 50 | 0% (1) | 100% (1) |" in tables and "| 3 | laplace | 50 | 0% (1) | 0% (1) |" in tables
     assert f"| BC | {bc['mse_confounded']:.3g} ± 0 |" in tables
 
 
