@@ -5,6 +5,7 @@ Usage::
     python recipes/find_iv.py                                  # a fresh confounded Linear dataset (d = 3)
     python recipes/find_iv.py --set generate.duration=5 --set generate.distribution=laplace
     python recipes/find_iv.py --data data/demos/LunarLanderContinuous_d3_normal_n20_s0 --regression nonlinear
+    python recipes/find_iv.py --plot none                      # table only
 
 Prints the per-lag table of ``c2l_rl.find_valid_iv`` (p-values, HSIC and moment statistics,
 decisions) and writes a PNG plot of p-value against lag (log scale, with the level). Defaults
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None):
     for w in caught:
         print(f"warning: {w.message}")
     print(f"Stage I took {time.perf_counter() - start:.2f} s")
-    if cfg["plot"]:
+    if cfg["plot"] and str(cfg["plot"]).lower() not in ("none", "null", "false"):
         path = Path(cfg["plot"])
         plot_p_values(result, path, title)
         print(f"plot: {path.resolve()}")
