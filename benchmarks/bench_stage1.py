@@ -152,8 +152,8 @@ def run_timing(args):
             result = find_valid_iv(data, max_lag=args.max_lag, seed=rep)
             times.append(time.perf_counter() - t0)
         rows.append((n, result.num_pairs[0], min(times), float(np.median(times))))
-        print(f"n={n:>7}  pairs(lag 1)={result.num_pairs[0]:>7}  best {min(times):7.3f} s  median {np.median(times):7.3f} s",
-              flush=True)
+        print(f"n={n:>7}  pairs(lag 1)={result.num_pairs[0]:>7}  best {min(times):7.3f} s  "
+              f"median {np.median(times):7.3f} s", flush=True)
     ref = (ref_before + reference_seconds()) / 2
     ns = np.array([r[1] for r in rows], dtype=float)
     ts = np.array([r[2] for r in rows])
@@ -205,7 +205,8 @@ def run_accuracy(args):
             for s in range(args.datasets)]
     t0 = time.time()
     rows = [r for chunk in _pool_map(_accuracy_job, jobs, args.workers) for r in chunk]
-    source = "make_env + ConfoundingNoise + collect_demonstrations" if args.generator == "env" else "numpy re-simulation"
+    source = ("make_env + ConfoundingNoise + collect_demonstrations" if args.generator == "env"
+              else "numpy re-simulation")
     print(f"\nStage I accuracy ({source}): Linear env (LQR expert, {GRID_ENV}), {args.num_trajectories} trajectories, "
           f"ConfoundingNoise {dict(GRID_CONFOUNDING, scale=args.scale or GRID_CONFOUNDING['scale'])}, "
           f"instrument={args.instrument}, regression={args.regression}, test={args.test}, max_lag={args.max_lag}, "

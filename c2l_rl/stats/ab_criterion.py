@@ -29,8 +29,8 @@ What is tested (choices that decide calibration and power; measured in
 * **A null for serially dependent pairs.** Consecutive pairs of one trajectory are not
   independent (``R_t`` is a moving average of confounders, ``z_t`` an autoregression), and
   the i.i.d. HSIC null then rejects valid lags far too often (measured on the Linear env:
-  34% of 270 valid-lag tests at level 0.05, 10% at 0.001). Both tests therefore estimate their null from block sums: each trajectory is
-  cut into blocks of ``block_length`` consecutive pairs, block sums of the statistic's
+  34% of 270 valid-lag tests at level 0.05, 10% at 0.001). Both tests therefore estimate
+  their null from block sums: each trajectory is cut into blocks of ``block_length`` consecutive pairs, block sums of the statistic's
   summands are treated as independent, and the null's cumulants are unbiased
   U-statistics of the blocks (HSIC: ``sum lambda chi2_1`` matched to three cumulants; moment
   test: a Wald statistic against an F law with the number of blocks as denominator degrees
@@ -175,7 +175,10 @@ class IVSearchResult:
 
     def table(self) -> str:
         """A per-lag table (p-values, statistics, decisions); the chosen lag is marked."""
-        head = f"{'lag':>4} {'pairs':>8} {'p-value':>10} {'HSIC stat':>11} {'HSIC p':>10} {'moment W':>10} {'df':>4} {'moment p':>10}  decision"
+        head = (
+            f"{'lag':>4} {'pairs':>8} {'p-value':>10} {'HSIC stat':>11} {'HSIC p':>10} "
+            f"{'moment W':>10} {'df':>4} {'moment p':>10}  decision"
+        )
         lines = [head, "-" * len(head)]
 
         def fmt(v: float, spec: str) -> str:
@@ -188,7 +191,8 @@ class IVSearchResult:
                 decision += "  <- instrument s_{t-%d}" % t.lag
             lines.append(
                 f"{t.lag:>4} {t.num_pairs:>8} {t.p_value:>10.3g} {fmt(t.hsic_statistic, '11.4g')} "
-                f"{fmt(t.hsic_p_value, '10.3g')} {fmt(t.moment_statistic, '10.4g')} {t.moment_df if t.moment_df else '-':>4} "
+                f"{fmt(t.hsic_p_value, '10.3g')} {fmt(t.moment_statistic, '10.4g')} "
+                f"{t.moment_df if t.moment_df else '-':>4} "
                 f"{fmt(t.moment_p_value, '10.3g')}  {decision}"
             )
         return "\n".join(lines)
@@ -223,7 +227,9 @@ def _resolve_hsic(hsic) -> dict:
     if isinstance(hsic, str):
         hsic = {"method": hsic}
     if not isinstance(hsic, dict):
-        raise ValueError(f"hsic must be None, a method name or a dict of options {sorted(HSIC_DEFAULTS)}; got {hsic!r}.")
+        raise ValueError(
+            f"hsic must be None, a method name or a dict of options {sorted(HSIC_DEFAULTS)}; got {hsic!r}."
+        )
     unknown = set(hsic) - set(HSIC_DEFAULTS)
     if unknown:
         raise ValueError(f"Unknown hsic options {sorted(unknown)}; valid ones are {sorted(HSIC_DEFAULTS)}.")
@@ -518,7 +524,8 @@ def find_valid_iv(
 
     Keyword Args:
         max_lag: ``w``, the largest lag tested (``>= 1`` and below the longest episode).
-        alpha: level of each lag's test. ``None``: ``min(0.01, 10 / n)`` with ``n`` the pairs at lag 1 (module docstring).
+        alpha: level of each lag's test. ``None``: ``min(0.01, 10 / n)`` with ``n`` the pairs at
+            lag 1 (see the module docstring).
         regression: ``"linear"`` (2SLS), ``"nonlinear"`` (sieve 2SLS on random features, for
             nonlinear experts) or an unfitted :class:`~c2l_rl.stats.iv_regression.LinearIVRegression` /
             :class:`~c2l_rl.stats.iv_regression.NonlinearIVRegression` to copy per lag.
@@ -587,7 +594,9 @@ def find_valid_iv(
         steps_action=torch.cat([table.observation, table.action], dim=1), series_gram=series.T @ series,
         regression=regression, test=test, options=options, block_length=block_length, alpha=alpha,
     )
-    tests = [_test_lag(ctx, k, regression_seed=seeds[2 * k], feature_seed=seeds[2 * k + 1]) for k in range(1, max_lag + 1)]
+    tests = [
+        _test_lag(ctx, k, regression_seed=seeds[2 * k], feature_seed=seeds[2 * k + 1]) for k in range(1, max_lag + 1)
+    ]
     lag = next((t.lag for t in tests if not t.reject), None)
     if lag is None:
         warnings.warn(

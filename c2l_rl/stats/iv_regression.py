@@ -142,7 +142,8 @@ class _IVRegressionBase:
     """Shared fit / predict logic: subclasses define the bases ``phi(x)`` and ``psi(z)``."""
 
     def __init__(self, *, ridge: float, second_stage_ridge: float | None = None):
-        for name, value in (("ridge", ridge), ("second_stage_ridge", ridge if second_stage_ridge is None else second_stage_ridge)):
+        second = ridge if second_stage_ridge is None else second_stage_ridge
+        for name, value in (("ridge", ridge), ("second_stage_ridge", second)):
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0; got {value!r}.")
         self.ridge = float(ridge)

@@ -299,7 +299,8 @@ class IVFinder(Transform):
         history_prev = tensordict.get(self.history_key, None) if tensordict is not None else None
         count_prev = tensordict.get(self.count_key, None) if tensordict is not None else None
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        if reset is not None and history_prev is not None and count_prev is not None and history_prev.shape == fresh.shape:
+        partial = reset is not None and history_prev is not None and count_prev is not None
+        if partial and history_prev.shape == fresh.shape:
             reset = reset.reshape(*batch, -1).any(-1)
             keep = ~reset
             fresh = torch.where(keep.reshape(*batch, 1, 1), history_prev, fresh)

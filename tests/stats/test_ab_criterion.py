@@ -191,7 +191,8 @@ def test_custom_keys_and_test_options():
     renamed = data.rename_key_("observation", "state").rename_key_("action", "commanded")
     result = find_valid_iv(renamed, max_lag=3, seed=0, keys={"observation": "state", "action": "commanded"})
     assert result.lag == 2
-    hsic_only = find_valid_iv(renamed, max_lag=3, seed=0, test="hsic", keys={"observation": "state", "action": "commanded"})
+    keys = {"observation": "state", "action": "commanded"}
+    hsic_only = find_valid_iv(renamed, max_lag=3, seed=0, test="hsic", keys=keys)
     assert all(math.isnan(t.moment_p_value) for t in hsic_only.tests)
     assert hsic_only.p_values == [t.hsic_p_value for t in hsic_only.tests]
 

@@ -42,7 +42,8 @@ def test_2sls_on_the_confounded_linear_env_recovers_the_lqr_gain():
     data = collect_demonstrations(env, expert, 10, max_steps=1000, seed=3,
                                   confounding=dict(duration=2, distribution="laplace", scale=0.5))
     obs, act = data["observation"].double(), data["action"].double()
-    s_t, a_t, z = obs[:, 1:].reshape(-1, 3), act[:, 1:].reshape(-1, 2), obs[:, :-1].reshape(-1, 3)  # k = 1 is valid for d = 2
+    # k = 1 is a valid lag for d = 2
+    s_t, a_t, z = obs[:, 1:].reshape(-1, 3), act[:, 1:].reshape(-1, 2), obs[:, :-1].reshape(-1, 3)
     truth = -env.base_env.expert_gain.double().T  # a = -K s
     iv = LinearIVRegression().fit(s_t, a_t, z)
     iv_error = (iv.coef_ - truth).abs().max().item()
