@@ -61,6 +61,7 @@ _EXPORTS: dict[str, str] = {
     "OptimisticAdam": "c2l_rl.optim.optimistic",
     # experts and evaluation
     "load_expert": "c2l_rl.experts",
+    "expert_record": "c2l_rl.experts",
     "evaluate_policy": "c2l_rl.evaluation",
     "PolicyEvaluation": "c2l_rl.evaluation",
 }

@@ -109,6 +109,7 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
     os.close(fd)
     try:
         torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; shipped files must be readable by everyone
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -123,6 +124,7 @@ def atomic_json_save(obj: dict, path: Path) -> None:
     with os.fdopen(fd, "w") as f:
         json.dump(obj, f, indent=2, sort_keys=True)
         f.write("\n")
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
