@@ -17,7 +17,8 @@ Three modes (all seeded, single-threaded per worker):
 Usage::
 
     python benchmarks/bench_stage1.py timing
-    python benchmarks/bench_stage1.py accuracy --lengths 400 600 800 1000 --workers 2
+    python benchmarks/bench_stage1.py accuracy --workers 2                  # T = 500, 600, 750, 1000
+    python benchmarks/bench_stage1.py accuracy --generator fast --workers 2  # numpy re-simulation, ~10x faster
     python benchmarks/bench_stage1.py calibration --datasets 40
 """
 from __future__ import annotations
@@ -285,7 +286,7 @@ def main(argv=None):
     parser.add_argument("--datasets", type=int, default=20)
     parser.add_argument("--num-trajectories", type=int, default=20)
     parser.add_argument("--max-steps", type=int, default=1000)
-    parser.add_argument("--lengths", nargs="+", default=[400, 600, 800, 1000],
+    parser.add_argument("--lengths", nargs="+", default=[500, 600, 750, 1000],
                         help="accuracy: trajectory lengths T evaluated (prefixes of one dataset per seed)")
     parser.add_argument("--scale", type=float, default=None)
     parser.add_argument("--instrument", default="state_action")
