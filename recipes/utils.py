@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import copy
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -273,7 +274,10 @@ def train_policy(
     prefix = f"{method}/"
 
     if method == "bc":
-        loss = BCLoss(actor, loss_function="l2")
+        with warnings.catch_warnings():
+            # torchrl 0.14's BCLoss does not annotate the target params it creates; harmless.
+            warnings.filterwarnings("ignore", message="The name target_actor_network_params")
+            loss = BCLoss(actor, loss_function="l2")
         buffer = make_buffer(valid_steps(data, mask), train_cfg["batch_size"], seed)
         optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
         log = train_loss(loss, buffer, optimizer, steps=train_cfg["steps"], log_every=train_cfg["log_every"],
