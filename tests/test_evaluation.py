@@ -15,14 +15,6 @@ from c2l_rl.evaluation import PolicyEvaluation
 CONFOUNDING = dict(duration=3, distribution="laplace", scale=0.3)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _scaled_expert(factor: float) -> TensorDictModule:
     gain = load_expert("Linear").module.gain
     lin = nn.Linear(3, 2, bias=False)

@@ -39,14 +39,6 @@ NUM_TRAJECTORIES, HORIZON = 64, 60
 VALID_LAG = CONFOUNDING["duration"] - 1
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def demonstrations(seed: int):
     expert = make_env("Linear", **ENV_KWARGS).base_env.expert_policy()
     env = make_env("Linear", batch_size=[NUM_TRAJECTORIES], max_steps=HORIZON, **ENV_KWARGS)

@@ -10,14 +10,6 @@ from torch import nn
 from c2l_rl import MinimaxIVLoss, OptimisticAdam
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _batch(n=4, t=7, ds=3, da=2, seed=0, lag=2):
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(n, t, ds, generator=g)

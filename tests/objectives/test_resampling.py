@@ -13,14 +13,6 @@ from c2l_rl import ResamplingIVLoss, make_env, resample_from_iv
 from c2l_rl.data.resampling import usable_iv_steps
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _clean_expert_data(n=3, t=12, seed=0, **env_kwargs):
     env = make_env("Linear", seed=seed, batch_size=[n], **env_kwargs)
     expert = env.base_env.expert_policy()

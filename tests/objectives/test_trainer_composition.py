@@ -38,14 +38,6 @@ FRAMES_PER_BATCH, ITERATIONS, OPTIM_STEPS, BATCH = 10, 8, 25, 256
 pytestmark = pytest.mark.filterwarnings("ignore:The 'optimizer' hook stage:FutureWarning")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def iv_steps():
     """Usable steps of lag-2 annotated, 3-TCN confounded Linear demonstrations (flat)."""

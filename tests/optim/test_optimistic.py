@@ -10,14 +10,6 @@ import torch
 from c2l_rl import OptimisticAdam
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _bilinear_distances(make_optimizer, steps: int) -> list[float]:
     """Plays ``min_x max_y x * y`` from (1, 1); returns the distance to (0, 0) after every step."""
     x = torch.nn.Parameter(torch.tensor(1.0))
