@@ -54,6 +54,7 @@ _EXPORTS: dict[str, str] = {
     "NonlinearIVRegression": "c2l_rl.stats.iv_regression",
     "find_valid_iv": "c2l_rl.stats.ab_criterion",
     "IVSearchResult": "c2l_rl.stats.ab_criterion",
+    "IVVoteResult": "c2l_rl.stats.ab_criterion",
     # objectives (Stage II)
     "MinimaxIVLoss": "c2l_rl.objectives.minimax",
     "ResamplingIVLoss": "c2l_rl.objectives.resampling",

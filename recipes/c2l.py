@@ -19,14 +19,13 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from utils import linear_gain_error, load_config, train_policy  # noqa: E402
+from utils import linear_gain_error, load_config, run_stage1, train_policy  # noqa: E402
 
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 
 from c2l_rl import (  # noqa: E402
     collect_demonstrations,
     evaluate_policy,
-    find_valid_iv,
     load_expert,
 )
 from c2l_rl.data.demonstrations import format_summary, summarize_demonstrations  # noqa: E402
@@ -52,11 +51,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(format_summary(summarize_demonstrations(data)))
 
     # 2. Stage I: the nearest past state that passes the AB criterion.
-    regression = cfg["regression"]
-    if regression == "auto":
-        regression = "linear" if env_name == "Linear" else "nonlinear"
-    search = find_valid_iv(data, max_lag=cfg["max_lag"], alpha=cfg["alpha"], regression=regression, seed=seed)
-    print(f"\n== Stage I ({regression} IV regression): valid instrument s_(t-k) with k = {search.lag} "
+    search, stage1 = run_stage1(data, cfg, env_name, seed)
+    print(f"\n== Stage I ({stage1['regression']} IV regression, {stage1['aggregate']} test): valid instrument s_(t-k) with k = {search.lag} "
           f"(true nearest valid lag d-1 = {cfg['duration'] - 1})")
     print(search)
 

@@ -18,11 +18,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from utils import linear_gain_error, load_config, method_lag, train_policy  # noqa: E402
+from utils import linear_gain_error, load_config, method_lag, run_stage1, train_policy  # noqa: E402
 
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 
-from c2l_rl import collect_demonstrations, evaluate_policy, find_valid_iv, load_demonstrations, load_expert  # noqa: E402
+from c2l_rl import collect_demonstrations, evaluate_policy, load_demonstrations, load_expert  # noqa: E402
 from c2l_rl.data.demonstrations import format_summary, load_demonstration_metadata, summarize_demonstrations  # noqa: E402
 
 
@@ -51,10 +51,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     lag = cfg["lag"]
     if lag is None and method in ("c2l", "c2l_star"):
-        regression = cfg["regression"]
-        if regression == "auto":
-            regression = "linear" if env_name == "Linear" else "nonlinear"
-        search = find_valid_iv(data, max_lag=cfg["max_lag"], alpha=cfg["alpha"], regression=regression, seed=seed)
+        search, _ = run_stage1(data, cfg, env_name, seed)
         print(search)
         lag = search.lag
     logger = CSVLogger(exp_name=f"{env_name}_{method}_seed{seed}", log_dir=cfg["logger_dir"])

@@ -74,15 +74,16 @@ def stage1_lag(cfg: dict, data, dataset_path: Path, seed: int) -> dict:
     """Stage I on the cell's ``N`` trajectories, cached next to the dataset."""
     from c2l_rl import find_valid_iv
 
-    options = {k: cfg[k] for k in ("max_lag", "alpha", "regression", "instrument")}
+    options = {k: cfg[k] for k in ("max_lag", "alpha", "regression", "instrument", "aggregate")}
     path = derived_path(dataset_path, f"stage1_N{data.shape[0]}_{stable_hash(options, 8)}.json")
 
     def compute() -> dict:
         start = time.perf_counter()
         with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="find_valid_iv: every lag")  # recorded as lag=None
+            warnings.filterwarnings("ignore", message="find_valid_iv: ")  # recorded as lag=None
             result = find_valid_iv(data, max_lag=int(cfg["max_lag"]), alpha=cfg["alpha"],
-                                   regression=cfg["regression"], instrument=cfg["instrument"], seed=seed)
+                                   regression=cfg["regression"], instrument=cfg["instrument"],
+                                   aggregate=cfg["aggregate"], seed=seed)
         return {"lag": result.lag, "p_values": result.p_values, "seconds": time.perf_counter() - start}
 
     return cached(path, compute, save=lambda v, p: p.write_text(json.dumps(v)),

@@ -321,3 +321,21 @@ def linear_gain_error(actor: TensorDictModule, expert_gain: torch.Tensor) -> flo
         return None
     gain = -net.weight.detach()
     return float(torch.linalg.norm(gain - expert_gain) / torch.linalg.norm(expert_gain))
+
+
+def stage1_options(cfg: dict, env_name: str) -> dict:
+    """``regression`` and ``aggregate`` of :func:`c2l_rl.find_valid_iv`; ``auto`` reads ``cfg["stage1_defaults"][env]``."""
+    defaults = (cfg.get("stage1_defaults") or {}).get(env_name, {"regression": "nonlinear", "aggregate": "pooled"})
+    options = {}
+    for key in ("regression", "aggregate"):
+        value = cfg.get(key, "auto")
+        options[key] = defaults[key] if value in (None, "auto") else value
+    return options
+
+
+def run_stage1(data: TensorDictBase, cfg: dict, env_name: str, seed: int):
+    """Stage I on ``data`` with the config's options; returns the search result (``.lag``)."""
+    from c2l_rl import find_valid_iv
+
+    options = stage1_options(cfg, env_name)
+    return find_valid_iv(data, max_lag=cfg["max_lag"], alpha=cfg["alpha"], seed=seed, **options), options

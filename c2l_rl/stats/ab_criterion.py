@@ -81,12 +81,17 @@ from c2l_rl.stats.iv_regression import (
 )
 from c2l_rl.stats.pairs import EpisodeTable, episode_table
 
-__all__ = ["DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "LagTest", "default_alpha", "find_valid_iv"]
+__all__ = [
+    "AGGREGATES", "DEFAULT_ALPHA", "INSTRUMENTS", "TESTS", "IVSearchResult", "IVVoteResult", "LagTest", "default_alpha",
+    "find_valid_iv",
+]
 
 #: Largest default level of a lag's test (the default is ``min(DEFAULT_ALPHA, 10 / n)``).
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
 INSTRUMENTS = ("state_action", "state")
+#: Accepted ``aggregate`` values of :func:`find_valid_iv`.
+AGGREGATES = ("pooled", "episodes")
 #: Accepted ``test`` values (``"auto"``: ``"combined"`` for a linear regression, ``"hsic"`` otherwise).
 TESTS = ("auto", "combined", "hsic", "moment")
 #: HSIC options and their defaults (``hsic=`` overrides any of them).
@@ -513,8 +518,10 @@ def find_valid_iv(
     hsic: dict | str | None = None,
     block_length: int | None = None,
     keys: dict[str, NestedKey] | None = None,
+    aggregate: str = "pooled",
+    segment_length: int | None = None,
     seed: int | None = None,
-) -> IVSearchResult:
+) -> "IVSearchResult | IVVoteResult":
     """Finds the smallest valid instrument lag ``k`` in ``1..max_lag`` with the AB criterion.
 
     Args:
@@ -541,11 +548,18 @@ def find_valid_iv(
         block_length: consecutive pairs per block of the serial-dependence nulls. ``None``:
             ``max(50, 5 * max_lag)``, raised so that there are at most :data:`MAX_BLOCKS` blocks.
         keys: overrides of the data keys (:data:`c2l_rl.stats.pairs.DEFAULT_KEYS`).
+        aggregate: ``"pooled"`` (default): one test per lag on all pairs. ``"episodes"``: the
+            criterion runs on every trajectory (or segment) separately, each with its own ``l``,
+            and the answer is the plurality of their lags (see the module docstring); returns an
+            :class:`IVVoteResult`.
+        segment_length: with ``aggregate="episodes"``, cut trajectories into segments of this
+            many steps, one vote each (``None``: whole trajectories).
         seed: seeds the random features; the same seed reproduces every number.
 
     Returns:
-        An :class:`IVSearchResult`: ``.lag`` (``None`` with a warning when every lag is
-        rejected), ``.p_values``, ``.statistics``, ``.num_pairs``, ``.table()``.
+        An :class:`IVSearchResult` (``aggregate="pooled"``) or :class:`IVVoteResult`
+        (``"episodes"``): ``.lag`` (``None`` with a warning when every lag is rejected),
+        ``.p_values``, ``.statistics``, ``.num_pairs``, ``.table()``.
 
     Raises:
         ValueError: for ``max_lag < 1``, ``max_lag >=`` the longest episode, missing keys,
@@ -568,12 +582,42 @@ def find_valid_iv(
     if seed is not None:
         _check_int("seed", seed, 0)
     _make_regression(regression, 0)  # validates early
+    if aggregate not in AGGREGATES:
+        raise ValueError(f"aggregate must be one of {AGGREGATES}; got {aggregate!r}.")
+    if segment_length is not None:
+        if aggregate != "episodes":
+            raise ValueError("segment_length only applies with aggregate='episodes'.")
+        segment_length = _check_int("segment_length", segment_length, max_lag + 2)
     table = episode_table(data, keys=keys)
     if max_lag >= table.longest_episode:
         raise ValueError(
             f"max_lag={max_lag} must be below the longest episode ({table.longest_episode} steps): a lag k needs "
             f"steps t >= k of the same episode. Lower max_lag or collect longer trajectories."
         )
+    search = dict(max_lag=max_lag, alpha=alpha, regression=regression, instrument=instrument, test=test,
+                  options=options, block_length=block_length)
+    if aggregate == "pooled":
+        result = _search_table(table, seed=seed, **search)
+        if result.lag is None:
+            warnings.warn(_ALL_REJECTED.format(what="every lag 1..%d was rejected at alpha=%g" % (max_lag, result.alpha)),
+                          stacklevel=2)
+        return result
+    result = _vote(table, segment_length=segment_length, seed=seed, **search)
+    if result.lag is None:
+        warnings.warn(_ALL_REJECTED.format(what="no trajectory accepted any lag 1..%d" % max_lag), stacklevel=2)
+    return result
+
+
+_ALL_REJECTED = (
+    "find_valid_iv: {what}; returning lag=None. Either the confounding persists longer than max_lag (raise it), "
+    "or the residual depends on the state whatever the lag: a misspecified l (try regression='nonlinear' or "
+    "aggregate='episodes'), clipped or multiplicative noise (the criterion assumes a_t = pi(s_t) + additive noise)."
+)
+
+
+def _search_table(table: EpisodeTable, *, max_lag, alpha, regression, instrument, test, options, block_length,
+                  seed) -> IVSearchResult:
+    """The pooled AB criterion on one :class:`EpisodeTable` (arguments validated by the caller)."""
     series, history = _instrument_series(table, instrument)
     n_max = int(table.lagged_rows(1, history=history).numel())
     alpha = default_alpha(n_max) if alpha is None else float(alpha)
@@ -598,16 +642,130 @@ def find_valid_iv(
         _test_lag(ctx, k, regression_seed=seeds[2 * k], feature_seed=seeds[2 * k + 1]) for k in range(1, max_lag + 1)
     ]
     lag = next((t.lag for t in tests if not t.reject), None)
-    if lag is None:
-        warnings.warn(
-            f"find_valid_iv: every lag 1..{max_lag} was rejected at alpha={alpha:g}; returning lag=None. "
-            "Either the confounding persists longer than max_lag (raise it), or the residual depends on the "
-            "state whatever the lag: a misspecified l (try regression='nonlinear'), clipped or multiplicative "
-            "noise (the criterion assumes a_t = pi(s_t) + additive noise).",
-            stacklevel=2,
-        )
     return IVSearchResult(
         lag=lag, alpha=alpha, tests=tuple(tests),
         regression=regression if isinstance(regression, str) else repr(regression), instrument=instrument,
         test=test, block_length=block_length,
     )
+
+
+# ------------------------------------------------------------------------------ per-trajectory votes
+
+
+@dataclass(frozen=True)
+class IVVoteResult:
+    """Outcome of :func:`find_valid_iv` with ``aggregate="episodes"``.
+
+    Attributes:
+        lag: the most frequent lag among the segments that accepted one (ties: the smaller
+            lag), or ``None`` when no segment accepted any lag.
+        votes: ``{lag or None: number of segments}``.
+        segment_results: one pooled :class:`IVSearchResult` per usable segment.
+        skipped: segments too short to test (fewer pairs or blocks than a test needs).
+        segment_length: steps per segment (``None``: whole trajectories).
+    """
+
+    lag: int | None
+    votes: dict
+    segment_results: tuple[IVSearchResult, ...]
+    skipped: int
+    segment_length: int | None
+
+    @property
+    def lags(self) -> list[int]:
+        return self.segment_results[0].lags
+
+    @property
+    def alpha(self) -> float:
+        """The median per-segment level (each segment's default is ``min(0.01, 10 / n)``)."""
+        return float(np.median([r.alpha for r in self.segment_results]))
+
+    def _per_lag(self, values) -> np.ndarray:
+        return np.array([[getattr(t, values) for t in r.tests] for r in self.segment_results], dtype=float)
+
+    @property
+    def p_values(self) -> list[float]:
+        """Median p-value per lag over the segments."""
+        return np.median(self._per_lag("p_value"), axis=0).tolist()
+
+    @property
+    def rejection_rates(self) -> list[float]:
+        """Share of segments rejecting each lag."""
+        return self._per_lag("reject").mean(axis=0).tolist()
+
+    @property
+    def statistics(self) -> list[float]:
+        """Median HSIC statistic per lag over the segments."""
+        return np.median(self._per_lag("hsic_statistic"), axis=0).tolist()
+
+    @property
+    def num_pairs(self) -> list[int]:
+        """Pairs per lag, summed over the segments."""
+        return self._per_lag("num_pairs").sum(axis=0).astype(int).tolist()
+
+    def table(self) -> str:
+        """Per lag: pairs, median p-value, rejection rate and votes; the chosen lag is marked."""
+        head = f"{'lag':>4} {'pairs':>8} {'median p':>10} {'rejected':>9} {'votes':>6}"
+        lines = [head, "-" * len(head)]
+        for k, n, p, rate in zip(self.lags, self.num_pairs, self.p_values, self.rejection_rates):
+            mark = "  <- instrument s_{t-%d}" % k if k == self.lag else ""
+            lines.append(f"{k:>4} {n:>8} {p:>10.3g} {rate:>9.0%} {self.votes.get(k, 0):>6}{mark}")
+        lines.append(f"none {'':>8} {'':>10} {'':>9} {self.votes.get(None, 0):>6}  (every lag rejected)")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        chosen = "None (no segment accepted a lag)" if self.lag is None else str(self.lag)
+        return (
+            f"IVVoteResult(lag={chosen}, segments={len(self.segment_results)}, skipped={self.skipped}, "
+            f"segment_length={self.segment_length})\n" + self.table()
+        )
+
+
+def _split_table(table: EpisodeTable, segment_length: int | None) -> list[EpisodeTable]:
+    """One :class:`EpisodeTable` per trajectory, or per ``segment_length``-step segment of one."""
+    starts = torch.cumsum(table.episode_lengths, 0) - table.episode_lengths
+    pieces = []
+    for start, length in zip(starts.tolist(), table.episode_lengths.tolist()):
+        size = length if segment_length is None else segment_length
+        for offset in range(0, length, size):
+            rows = slice(start + offset, start + min(offset + size, length))
+            n = rows.stop - rows.start
+            pieces.append(EpisodeTable(
+                observation=table.observation[rows], action=table.action[rows],
+                episode=torch.zeros(n, dtype=torch.int64), step=torch.arange(n),
+                source_index=table.source_index[rows], episode_lengths=torch.tensor([n]),
+            ))
+    return pieces
+
+
+def _segment_block_length(num_steps: int, max_lag: int) -> int:
+    """Blocks of the serial null within one segment: the pooled default, shrunk to leave 2 * MIN_BLOCKS blocks."""
+    usable = num_steps - max_lag - 1
+    return max(5, min(max(50, 5 * max_lag), usable // (2 * MIN_BLOCKS)))
+
+
+def _vote(table: EpisodeTable, *, segment_length, seed, block_length, **search) -> IVVoteResult:
+    pieces = _split_table(table, segment_length)
+    seeds = np.random.SeedSequence(seed).generate_state(len(pieces))
+    results, skipped = [], 0
+    for piece, piece_seed in zip(pieces, seeds):
+        if piece.num_steps <= search["max_lag"] + 1:
+            skipped += 1
+            continue
+        length = block_length if block_length is not None else _segment_block_length(piece.num_steps, search["max_lag"])
+        try:
+            results.append(_search_table(piece, block_length=length, seed=int(piece_seed), **search))
+        except ValueError:  # too few pairs or blocks in this segment
+            skipped += 1
+    if not results:
+        raise ValueError(
+            f"aggregate='episodes': none of the {len(pieces)} segments is long enough to test lags 1..{search['max_lag']} "
+            f"(each needs >= {MIN_BLOCKS} blocks of pairs). Use longer segments or aggregate='pooled'."
+        )
+    votes: dict = {}
+    for r in results:
+        votes[r.lag] = votes.get(r.lag, 0) + 1
+    accepted = {k: v for k, v in votes.items() if k is not None}
+    lag = min(accepted, key=lambda k: (-accepted[k], k)) if accepted else None
+    return IVVoteResult(lag=lag, votes=votes, segment_results=tuple(results), skipped=skipped,
+                        segment_length=segment_length)

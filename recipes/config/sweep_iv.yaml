@@ -27,6 +27,7 @@ env_kwargs: {}
 # ---- Stage I (find_valid_iv)
 max_lag: 8                # w: lags 1..w are tested (covers d - 1 = 6 at d = 7)
 regression: linear        # linear | nonlinear (the env group picks)
+aggregate: pooled          # pooled | episodes (one test per trajectory, plurality vote; the env group picks)
 alpha: null               # null = find_valid_iv's default level (0.01)
 instrument: state_action  # state_action (default) | state (the paper's z = s_{t-k})
 # ---- bookkeeping

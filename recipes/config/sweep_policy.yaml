@@ -30,6 +30,7 @@ env_kwargs: {}
 # ---- Stage I (for c2l and c2l_star; doubil / residuil always use lag 1)
 max_lag: 8
 regression: linear
+aggregate: pooled          # pooled | episodes (one test per trajectory, plurality vote; the env group picks)
 alpha: null
 instrument: state_action
 # ---- Stage II (recipes/utils.py train_policy; env groups override the network and optimiser)

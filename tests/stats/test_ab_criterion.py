@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from c2l_rl import collect_demonstrations, make_env
 from c2l_rl.envs.linear import LinearSystemEnv
 from c2l_rl.noise import sample_noise
-from c2l_rl.stats.ab_criterion import IVSearchResult, default_alpha, find_valid_iv
+from c2l_rl.stats.ab_criterion import IVSearchResult, IVVoteResult, default_alpha, find_valid_iv
 
 
 def linear_tcn(num_trajectories, steps, duration, distribution, *, seed, scale=0.5, state_noise=0.1,
@@ -235,3 +235,44 @@ def test_invalid_data_raises():
         find_valid_iv(bad, max_lag=2)
     with pytest.raises(ValueError, match="TensorDict"):
         find_valid_iv({"observation": torch.zeros(3)}, max_lag=1)
+
+
+# ------------------------------------------------------------------ per-trajectory votes
+def test_episode_votes_recover_the_lag_where_the_pooled_linear_test_rejects_everything():
+    """A misspecified linear l is rejected at every lag on all pairs; on one trajectory at a time
+    its (local) misspecification is below the test's resolution and the plurality is d - 1."""
+    data = linear_tcn(40, 500, 3, "laplace", seed=8, policy=_smooth_nonlinear_policy())
+    with pytest.warns(UserWarning, match="every lag 1..4 was rejected"):
+        assert find_valid_iv(data, max_lag=4, seed=0).lag is None
+    result = find_valid_iv(data, max_lag=4, aggregate="episodes", seed=0)
+    assert isinstance(result, IVVoteResult)
+    assert result.lag == 2, result
+    assert sum(result.votes.values()) == 40 and result.skipped == 0
+    assert result.votes[2] > result.votes.get(1, 0)
+    assert result.rejection_rates[0] > 0.5 > result.rejection_rates[1]  # lag 1 invalid, lag 2 valid
+    assert result.num_pairs[0] == 40 * 498  # lag 1 with a_{t-2} in the instrument: t >= 2
+    assert "<- instrument s_{t-2}" in result.table() and "IVVoteResult(lag=2" in repr(result)
+
+
+def test_segments_split_trajectories_and_short_ones_are_skipped():
+    data = linear_tcn(4, 500, 2, "laplace", seed=3)
+    result = find_valid_iv(data, max_lag=3, aggregate="episodes", segment_length=230, seed=0)
+    # each trajectory: segments of 230, 230 and 40 steps; the 40-step piece has too few blocks
+    assert len(result.segment_results) == 8 and result.skipped == 4
+    assert result.lag == 1, result
+    again = find_valid_iv(data, max_lag=3, aggregate="episodes", segment_length=230, seed=0)
+    assert again.p_values == result.p_values
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(aggregate="median"), "aggregate must be one of"),
+        (dict(segment_length=100), "only applies with aggregate='episodes'"),
+        (dict(aggregate="episodes", segment_length=3), "segment_length must be an integer >= 4"),
+        (dict(aggregate="episodes", segment_length=20), "none of the .* segments is long enough"),
+    ],
+)
+def test_invalid_vote_arguments_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        find_valid_iv(_small(), max_lag=2, **kwargs)

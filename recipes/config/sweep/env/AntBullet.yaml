@@ -2,10 +2,11 @@
 # AntBullet (pybullet_envs_gymnasium) with the shipped SAC expert.
 env: AntBullet
 env_kwargs: {}
-scale: 0.1            # keeps clipping at the [-1, 1] action bounds rare
+scale: 0.5            # a strong confounder; clipping at the bounds only touches the executed action
 max_steps: 1000       # the env's own limit
 num_envs: 5           # SerialEnv of 5 envs collecting together
-regression: nonlinear # sieve 2SLS: the expert is an MLP
+regression: nonlinear    # Stage I's l(.) (measured choice, RESULTS.md T1)
+aggregate: pooled     # one test on all pairs
 actor:
   hidden_sizes: [256, 256]
 discriminator:

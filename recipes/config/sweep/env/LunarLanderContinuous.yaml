@@ -5,7 +5,8 @@ env_kwargs: {}
 scale: 0.1            # keeps clipping at the [-1, 1] action bounds rare (a few % of entries)
 max_steps: 1000       # the env's own limit; most expert episodes end earlier (landing or crash)
 num_envs: 5           # SerialEnv of 5 envs collecting together
-regression: nonlinear # sieve 2SLS: the expert is an MLP
+regression: linear    # Stage I's l(.) (measured choice, RESULTS.md T1)
+aggregate: episodes   # one test per trajectory, plurality vote
 actor:
   hidden_sizes: [256, 256]
 discriminator:
