@@ -39,6 +39,26 @@ What is tested (choices that decide calibration and power; measured in
   residual is exactly orthogonal to the fitted instrument directions; the moment test
   accounts for the estimation of ``l`` through its influence function.
 
+* **Pooled or per trajectory** (``aggregate``). A nonparametric ``l`` is never exact: its
+  approximation error ``pi_E(s_t) - l(s_t)`` is a function of ``s_t``, hence of every lagged
+  state, and the test's resolution shrinks like ``1 / sqrt(n)``. With enough pairs pooled from
+  many trajectories (``aggregate="pooled"``) the error is detected and every lag is rejected
+  (measured with the shipped LunarLander expert, N = 50, d = 3: p < 1e-7 at every lag with the
+  sieve, p < 1e-16 with a linear ``l``, while the oracle residual ``a_t - pi_E(s_t)`` is
+  rejected only at the invalid lag 1). ``aggregate="episodes"`` runs the criterion on every
+  trajectory (or ``segment_length``-step segment) separately, each with its own ``l`` fitted on
+  it, and takes a majority vote per lag (the C2L authors' protocol, a per-trajectory test and
+  a majority vote): the answer is the first lag rejected by at most ``max_rejection_share``
+  (default one half) of the trajectories. On one trajectory a linear ``l`` is a local
+  linearisation whose error is mostly below the test's resolution, while the confounders shared
+  with ``a_{t-k-1}`` at an invalid lag are not (same data: lag 1 rejected in 66% of the
+  trajectories, lag 2 in 18%). The misspecification left still rejects valid lags in 10–45% of
+  LunarLander trajectories, which is why the share is not compared with ``alpha``; the price is
+  power: a lag rejected by fewer than half of the trajectories is accepted, so weak invalid lags
+  (far confounders when ``d >= 4``) pass. The first lag each trajectory accepts is kept as
+  ``votes``. Each segment's default level is ``min(0.01, 10 / n_segment)`` and its block length is
+  shrunk to leave ``2 * MIN_BLOCKS`` blocks.
+
 Default level: ``alpha = min(0.01, 10 / n)`` per lag, ``n`` the number of pairs (the C2L
 authors' ``10 / n``, capped). The procedure stops at the first lag it does not reject, so its
 exact-lag accuracy is at most ``1 - alpha`` (a false rejection at the valid lag moves the
@@ -520,6 +540,7 @@ def find_valid_iv(
     keys: dict[str, NestedKey] | None = None,
     aggregate: str = "pooled",
     segment_length: int | None = None,
+    max_rejection_share: float = 0.5,
     seed: int | None = None,
 ) -> "IVSearchResult | IVVoteResult":
     """Finds the smallest valid instrument lag ``k`` in ``1..max_lag`` with the AB criterion.
@@ -550,10 +571,12 @@ def find_valid_iv(
         keys: overrides of the data keys (:data:`c2l_rl.stats.pairs.DEFAULT_KEYS`).
         aggregate: ``"pooled"`` (default): one test per lag on all pairs. ``"episodes"``: the
             criterion runs on every trajectory (or segment) separately, each with its own ``l``,
-            and the answer is the plurality of their lags (see the module docstring); returns an
-            :class:`IVVoteResult`.
+            and the answer is the first lag rejected by at most ``max_rejection_share`` of them
+            (see the module docstring); returns an :class:`IVVoteResult`.
         segment_length: with ``aggregate="episodes"``, cut trajectories into segments of this
             many steps, one vote each (``None``: whole trajectories).
+        max_rejection_share: with ``aggregate="episodes"``, a lag is accepted when at most this
+            share of the segments reject it. Defaults to ``0.5`` (a majority accepts).
         seed: seeds the random features; the same seed reproduces every number.
 
     Returns:
@@ -588,6 +611,9 @@ def find_valid_iv(
         if aggregate != "episodes":
             raise ValueError("segment_length only applies with aggregate='episodes'.")
         segment_length = _check_int("segment_length", segment_length, max_lag + 2)
+    if isinstance(max_rejection_share, bool) or not isinstance(max_rejection_share, (int, float)) \
+            or not 0.0 <= float(max_rejection_share) < 1.0:
+        raise ValueError(f"max_rejection_share must be in [0, 1); got {max_rejection_share!r}.")
     table = episode_table(data, keys=keys)
     if max_lag >= table.longest_episode:
         raise ValueError(
@@ -602,9 +628,12 @@ def find_valid_iv(
             warnings.warn(_ALL_REJECTED.format(what="every lag 1..%d was rejected at alpha=%g" % (max_lag, result.alpha)),
                           stacklevel=2)
         return result
-    result = _vote(table, segment_length=segment_length, seed=seed, **search)
+    result = _vote(table, segment_length=segment_length, max_rejection_share=float(max_rejection_share), seed=seed,
+                   **search)
     if result.lag is None:
-        warnings.warn(_ALL_REJECTED.format(what="no trajectory accepted any lag 1..%d" % max_lag), stacklevel=2)
+        warnings.warn(_ALL_REJECTED.format(
+            what="every lag 1..%d was rejected by more than %g of the trajectories" % (max_lag, max_rejection_share)),
+            stacklevel=2)
     return result
 
 
@@ -657,12 +686,13 @@ class IVVoteResult:
     """Outcome of :func:`find_valid_iv` with ``aggregate="episodes"``.
 
     Attributes:
-        lag: the most frequent lag among the segments that accepted one (ties: the smaller
-            lag), or ``None`` when no segment accepted any lag.
-        votes: ``{lag or None: number of segments}``.
+        lag: the first lag rejected by at most ``max_rejection_share`` of the segments, or
+            ``None`` when every lag is rejected by more.
+        votes: ``{lag or None: number of segments}``: the first lag each segment accepts.
         segment_results: one pooled :class:`IVSearchResult` per usable segment.
         skipped: segments too short to test (fewer pairs or blocks than a test needs).
         segment_length: steps per segment (``None``: whole trajectories).
+        max_rejection_share: the acceptance rule's threshold.
     """
 
     lag: int | None
@@ -670,6 +700,7 @@ class IVVoteResult:
     segment_results: tuple[IVSearchResult, ...]
     skipped: int
     segment_length: int | None
+    max_rejection_share: float
 
     @property
     def lags(self) -> list[int]:
@@ -704,7 +735,7 @@ class IVVoteResult:
         return self._per_lag("num_pairs").sum(axis=0).astype(int).tolist()
 
     def table(self) -> str:
-        """Per lag: pairs, median p-value, rejection rate and votes; the chosen lag is marked."""
+        """Per lag: pairs, median p-value, share of segments rejecting and first-accept votes; the lag is marked."""
         head = f"{'lag':>4} {'pairs':>8} {'median p':>10} {'rejected':>9} {'votes':>6}"
         lines = [head, "-" * len(head)]
         for k, n, p, rate in zip(self.lags, self.num_pairs, self.p_values, self.rejection_rates):
@@ -717,7 +748,7 @@ class IVVoteResult:
         chosen = "None (no segment accepted a lag)" if self.lag is None else str(self.lag)
         return (
             f"IVVoteResult(lag={chosen}, segments={len(self.segment_results)}, skipped={self.skipped}, "
-            f"segment_length={self.segment_length})\n" + self.table()
+            f"segment_length={self.segment_length}, max_rejection_share={self.max_rejection_share:g})\n" + self.table()
         )
 
 
@@ -744,7 +775,7 @@ def _segment_block_length(num_steps: int, max_lag: int) -> int:
     return max(5, min(max(50, 5 * max_lag), usable // (2 * MIN_BLOCKS)))
 
 
-def _vote(table: EpisodeTable, *, segment_length, seed, block_length, **search) -> IVVoteResult:
+def _vote(table: EpisodeTable, *, segment_length, max_rejection_share, seed, block_length, **search) -> IVVoteResult:
     pieces = _split_table(table, segment_length)
     seeds = np.random.SeedSequence(seed).generate_state(len(pieces))
     results, skipped = [], 0
@@ -765,7 +796,7 @@ def _vote(table: EpisodeTable, *, segment_length, seed, block_length, **search) 
     votes: dict = {}
     for r in results:
         votes[r.lag] = votes.get(r.lag, 0) + 1
-    accepted = {k: v for k, v in votes.items() if k is not None}
-    lag = min(accepted, key=lambda k: (-accepted[k], k)) if accepted else None
+    shares = np.mean([[t.reject for t in r.tests] for r in results], axis=0)
+    lag = next((k + 1 for k, share in enumerate(shares) if share <= max_rejection_share), None)
     return IVVoteResult(lag=lag, votes=votes, segment_results=tuple(results), skipped=skipped,
-                        segment_length=segment_length)
+                        segment_length=segment_length, max_rejection_share=max_rejection_share)

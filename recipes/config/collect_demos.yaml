@@ -16,16 +16,16 @@ out: null                # dataset directory; null = data/demos/<env>_d<duration
 overwrite: false
 progress: true
 
-# Per-env confounding scale (std of u, before the weights). Heavy clipping breaks the additive
-# model Stage I relies on (a_t = pi(s_t) + noise): keep the share of clipped action entries
-# small. Measured with the experts shipped on 2026-12-12 (still training; d = 3, unit weights,
-# 3 trajectories of <= 300 steps; the summary prints clipped_fraction, re-check after retraining):
-#   LunarLanderContinuous  scale 0.05: 2.6%   0.1: 2.6%   0.2: 6.6%   0.3: 15%
-#   HalfCheetahBullet      scale 0.05: 6.5%   0.1: 7.8%   0.2: 15%    0.3: 24%  (expert near its bounds)
-#   AntBullet              scale 0.1: 0.0%    0.2: 0.1%   0.3: 4.4%
-# Linear is unbounded (never clips).
+# Per-env confounding scale (std of u, before the weights). The recorded `action` is the commanded
+# one (expert + confounding), so clipping at the action bounds only changes the executed action and
+# the dynamics: the additive model a_t = pi(s_t) + noise that Stage I and II rely on still holds.
+# A stronger confounder makes invalid lags easier to detect against the IV regression's own
+# approximation error (measured, d = 3, N = 10, RESULTS.md T1): HalfCheetah at scale 0.1 every lag is
+# rejected, at 0.5 the vote over trajectories is right in 9/10. Clipped share of action entries with
+# the experts of 2026-12-12 (d = 3, unit weights): LunarLander 0.1: 5%, 0.5: 34%; HalfCheetah 0.5:
+# 39%; Ant 0.5: ~15%, 1.0: 58%. Linear is unbounded (never clips).
 default_scales:
   Linear: 0.5
   LunarLanderContinuous: 0.1
-  HalfCheetahBullet: 0.1
-  AntBullet: 0.2
+  HalfCheetahBullet: 0.5
+  AntBullet: 0.5

@@ -248,7 +248,7 @@ def test_episode_votes_recover_the_lag_where_the_pooled_linear_test_rejects_ever
     assert isinstance(result, IVVoteResult)
     assert result.lag == 2, result
     assert sum(result.votes.values()) == 40 and result.skipped == 0
-    assert result.votes[2] > result.votes.get(1, 0)
+    assert result.votes[2] > result.votes.get(1, 0)  # the first lag each trajectory accepts
     assert result.rejection_rates[0] > 0.5 > result.rejection_rates[1]  # lag 1 invalid, lag 2 valid
     assert result.num_pairs[0] == 40 * 498  # lag 1 with a_{t-2} in the instrument: t >= 2
     assert "<- instrument s_{t-2}" in result.table() and "IVVoteResult(lag=2" in repr(result)
@@ -271,8 +271,20 @@ def test_segments_split_trajectories_and_short_ones_are_skipped():
         (dict(segment_length=100), "only applies with aggregate='episodes'"),
         (dict(aggregate="episodes", segment_length=3), "segment_length must be an integer >= 4"),
         (dict(aggregate="episodes", segment_length=20), "none of the .* segments is long enough"),
+        (dict(aggregate="episodes", max_rejection_share=1.0), "max_rejection_share must be in"),
     ],
 )
 def test_invalid_vote_arguments_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         find_valid_iv(_small(), max_lag=2, **kwargs)
+
+
+def test_a_lag_is_accepted_when_at_most_the_given_share_of_trajectories_rejects_it():
+    """Linear, d = 4, 10 short trajectories: the invalid lag 2 is rejected by only some trajectories."""
+    data = linear_tcn(10, 500, 4, "laplace", seed=2)
+    majority = find_valid_iv(data, max_lag=5, aggregate="episodes", seed=0)
+    share = majority.rejection_rates[1]
+    assert 0.0 < share <= 0.5 and majority.lag == 2, majority
+    strict = find_valid_iv(data, max_lag=5, aggregate="episodes", max_rejection_share=share / 2, seed=0)
+    assert strict.lag == 3, strict
+    assert find_valid_iv(data, max_lag=5, seed=0).lag == 3  # pooled: all 10 x 500 pairs, full power

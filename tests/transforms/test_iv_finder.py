@@ -137,6 +137,8 @@ def test_fit_finds_the_lag_and_reports_failure():
     assert (out["iv_lag"] == 3).all()
     with pytest.raises(ValueError, match="every lag 1..2 was rejected"):
         IVFinder(max_lag=2, search_kwargs=dict(seed=0)).fit(data)
+    voted = IVFinder(max_lag=5, search_kwargs=dict(seed=0, aggregate="episodes", max_rejection_share=0.25)).fit(data)
+    assert voted.lag == 3 and sum(voted.search_result.votes.values()) == 10
 
 
 def test_validation():

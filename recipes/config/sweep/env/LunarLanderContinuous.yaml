@@ -18,3 +18,5 @@ train:
 minimax:
   lr: 5.0e-5
   discriminator_penalty: 1.0e-3
+resampling:
+  batch_size: 256    # x num_samples rows per step through a 256x256 MLP (1024 costs ~4x more CPU)
