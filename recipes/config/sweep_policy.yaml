@@ -49,6 +49,7 @@ train:
 minimax:
   lr: 3.0e-3
   betas: [0.0, 0.01]
+  lr_schedule: constant   # constant | linear (decay to 0 over train.steps)
   bc_coeff: 0.0
   discriminator_penalty: 0.0
 resampling:

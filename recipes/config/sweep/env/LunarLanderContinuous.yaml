@@ -16,7 +16,11 @@ train:
   lr: 3.0e-4
   weight_decay: 1.0e-3
 minimax:
-  lr: 5.0e-5
+  # Swamy et al.'s lr 5e-5 is for 5e4 iterations; at 3000 steps it leaves the game unconverged. A probe
+  # (c2l_star, N=30, seed 0, profile standard) gave MSE / J_norm: 5e-5 0.205 / 0.21, 3e-4 0.216 / 0.45,
+  # 1e-3 0.239 / 0.46, 1e-3 decayed 0.183 / 0.28, 3e-3 decayed linearly to 0: 0.169 / 0.49.
+  lr: 3.0e-3
+  lr_schedule: linear
   discriminator_penalty: 1.0e-3
 resampling:
   batch_size: 256    # x num_samples rows per step through a 256x256 MLP (1024 costs ~4x more CPU)
