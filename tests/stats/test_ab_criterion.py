@@ -272,6 +272,9 @@ def test_segments_split_trajectories_and_short_ones_are_skipped():
         (dict(aggregate="episodes", segment_length=3), "segment_length must be an integer >= 4"),
         (dict(aggregate="episodes", segment_length=20), "none of the .* segments is long enough"),
         (dict(aggregate="episodes", max_rejection_share=1.0), "max_rejection_share must be in"),
+        (dict(group_size=2), "group_size only applies with aggregate='episodes'"),
+        (dict(aggregate="episodes", group_size=0), "group_size must be an integer >= 1"),
+        (dict(aggregate="episodes", group_size=2, segment_length=100), "not both"),
     ],
 )
 def test_invalid_vote_arguments_raise(kwargs, match):
@@ -288,3 +291,19 @@ def test_a_lag_is_accepted_when_at_most_the_given_share_of_trajectories_rejects_
     strict = find_valid_iv(data, max_lag=5, aggregate="episodes", max_rejection_share=share / 2, seed=0)
     assert strict.lag == 3, strict
     assert find_valid_iv(data, max_lag=5, seed=0).lag == 3  # pooled: all 10 x 500 pairs, full power
+
+
+def test_groups_pool_whole_trajectories_per_vote_and_regain_the_power_single_trajectories_lack():
+    """Same data as above: one trajectory per vote accepts the weak invalid lag 2; votes over
+    groups of 5 trajectories (2 groups) have the pooled test's power and find d - 1 = 3."""
+    data = linear_tcn(10, 500, 4, "laplace", seed=2)
+    grouped = find_valid_iv(data, max_lag=5, aggregate="episodes", group_size=5, seed=0)
+    assert isinstance(grouped, IVVoteResult) and grouped.group_size == 5
+    assert len(grouped.segment_results) == 2 and grouped.skipped == 0
+    assert grouped.lag == 3, grouped
+    pooled = find_valid_iv(data, max_lag=5, seed=0)
+    assert grouped.num_pairs == pooled.num_pairs  # every lagged pair once, none across trajectories
+    # group counts: round(N / group_size) groups of near-equal size
+    assert len(find_valid_iv(data, max_lag=5, aggregate="episodes", group_size=4, seed=0).segment_results) == 2
+    assert len(find_valid_iv(data, max_lag=5, aggregate="episodes", group_size=30, seed=0).segment_results) == 1
+    assert "group_size=5" in repr(grouped)
