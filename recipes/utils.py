@@ -324,12 +324,20 @@ def linear_gain_error(actor: TensorDictModule, expert_gain: torch.Tensor) -> flo
 
 
 def stage1_options(cfg: dict, env_name: str) -> dict:
-    """``regression`` and ``aggregate`` of :func:`c2l_rl.find_valid_iv`; ``auto`` reads ``cfg["stage1_defaults"][env]``."""
+    """``regression``, ``aggregate`` and ``group_size`` of :func:`c2l_rl.find_valid_iv`.
+
+    ``auto`` (or a missing key) reads ``cfg["stage1_defaults"][env]``; ``group_size`` follows the
+    chosen aggregate's default only when ``aggregate`` itself is ``auto``.
+    """
     defaults = (cfg.get("stage1_defaults") or {}).get(env_name, {"regression": "nonlinear", "aggregate": "pooled"})
     options = {}
     for key in ("regression", "aggregate"):
         value = cfg.get(key, "auto")
         options[key] = defaults[key] if value in (None, "auto") else value
+    if cfg.get("aggregate", "auto") in (None, "auto"):
+        options["group_size"] = defaults.get("group_size")
+    else:
+        options["group_size"] = cfg.get("group_size")
     return options
 
 

@@ -5,8 +5,10 @@ env_kwargs: {}
 scale: 0.5            # a strong confounder; clipping at the bounds only touches the executed action
 max_steps: 1000       # the env's own limit
 num_envs: 5           # SerialEnv of 5 envs collecting together
-regression: nonlinear    # Stage I's l(.) (measured choice, RESULTS.md T1)
-aggregate: pooled     # one test on all pairs
+regression: linear    # Stage I's l(.) (measured choice, RESULTS.md T1)
+aggregate: episodes   # votes over groups of trajectories:
+group_size: 10        # 10 trajectories per test (probe, quick datasets, d = 2 and 3, N = 10/30/50, 3 reps:
+                      # 18/18 exact; pooled nonlinear 7/18, groups of 10 with the nonlinear l 6/18)
 actor:
   hidden_sizes: [256, 256]
 discriminator:
@@ -15,8 +17,9 @@ train:
   steps: 20000
   lr: 3.0e-4
   weight_decay: 5.0e-3
-minimax:
-  lr: 5.0e-5
+minimax:              # as LunarLander's (probe there): 5e-5 leaves the game unconverged in 1e3-1e4 steps
+  lr: 3.0e-3
+  lr_schedule: linear
   discriminator_penalty: 1.0e-3
 resampling:
   batch_size: 256    # x num_samples rows per step through a 256x256 MLP (1024 costs ~4x more CPU)

@@ -15,8 +15,9 @@ train:
   steps: 20000
   lr: 3.0e-4
   weight_decay: 5.0e-3
-minimax:
-  lr: 5.0e-5
+minimax:              # as LunarLander's (probe there): 5e-5 leaves the game unconverged in 1e3-1e4 steps
+  lr: 3.0e-3
+  lr_schedule: linear
   discriminator_penalty: 1.0e-3
 resampling:
   batch_size: 256    # x num_samples rows per step through a 256x256 MLP (1024 costs ~4x more CPU)
