@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 2. Stage I: the nearest past state that passes the AB criterion.
     search, stage1 = run_stage1(data, cfg, env_name, seed)
-    group = f", {stage1['group_size']} trajectories per vote" if stage1.get("group_size") else ""
+    group = f", votes of >= {stage1['group_steps']} steps" if stage1.get("group_steps") else ""
     print(f"\n== Stage I ({stage1['regression']} IV regression, {stage1['aggregate']} test{group}): valid instrument s_(t-k) with k = {search.lag} "
           f"(true nearest valid lag d-1 = {cfg['duration'] - 1})")
     print(search)

@@ -74,7 +74,7 @@ def identify(cfg: dict) -> dict:
         warnings.filterwarnings("ignore", message="find_valid_iv: ")  # recorded as lag=None
         result = find_valid_iv(subset, max_lag=int(cfg["max_lag"]), alpha=cfg["alpha"], regression=cfg["regression"],
                                instrument=cfg["instrument"], aggregate=cfg["aggregate"],
-                               group_size=cfg.get("group_size"), seed=seed)
+                               group_steps=cfg.get("group_steps"), seed=seed)
     stage1_s = time.perf_counter() - start
     lag = result.lag
     log.info("%s d=%d %s N=%d rep=%d: lag %s (nearest valid %d) in %.2f s", cfg["env"], d, cfg["distribution"],

@@ -75,8 +75,8 @@ def stage1_lag(cfg: dict, data, dataset_path: Path, seed: int) -> dict:
     from c2l_rl import find_valid_iv
 
     options = {k: cfg[k] for k in ("max_lag", "alpha", "regression", "instrument", "aggregate")}
-    if cfg.get("group_size") is not None:  # optional key (env groups that vote over groups of trajectories)
-        options["group_size"] = int(cfg["group_size"])
+    if cfg.get("group_steps") is not None:  # optional key (env groups that vote over groups of trajectories)
+        options["group_steps"] = int(cfg["group_steps"])
     path = derived_path(dataset_path, f"stage1_N{data.shape[0]}_{stable_hash(options, 8)}.json")
 
     def compute() -> dict:
@@ -85,7 +85,7 @@ def stage1_lag(cfg: dict, data, dataset_path: Path, seed: int) -> dict:
             warnings.filterwarnings("ignore", message="find_valid_iv: ")  # recorded as lag=None
             result = find_valid_iv(data, max_lag=int(cfg["max_lag"]), alpha=cfg["alpha"],
                                    regression=cfg["regression"], instrument=cfg["instrument"],
-                                   aggregate=cfg["aggregate"], group_size=options.get("group_size"), seed=seed)
+                                   aggregate=cfg["aggregate"], group_steps=options.get("group_steps"), seed=seed)
         return {"lag": result.lag, "p_values": result.p_values, "seconds": time.perf_counter() - start}
 
     return cached(path, compute, save=lambda v, p: p.write_text(json.dumps(v)),

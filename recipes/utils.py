@@ -324,9 +324,9 @@ def linear_gain_error(actor: TensorDictModule, expert_gain: torch.Tensor) -> flo
 
 
 def stage1_options(cfg: dict, env_name: str) -> dict:
-    """``regression``, ``aggregate`` and ``group_size`` of :func:`c2l_rl.find_valid_iv`.
+    """``regression``, ``aggregate`` and ``group_steps`` of :func:`c2l_rl.find_valid_iv`.
 
-    ``auto`` (or a missing key) reads ``cfg["stage1_defaults"][env]``; ``group_size`` follows the
+    ``auto`` (or a missing key) reads ``cfg["stage1_defaults"][env]``; ``group_steps`` follows the
     chosen aggregate's default only when ``aggregate`` itself is ``auto``.
     """
     defaults = (cfg.get("stage1_defaults") or {}).get(env_name, {"regression": "nonlinear", "aggregate": "pooled"})
@@ -335,9 +335,9 @@ def stage1_options(cfg: dict, env_name: str) -> dict:
         value = cfg.get(key, "auto")
         options[key] = defaults[key] if value in (None, "auto") else value
     if cfg.get("aggregate", "auto") in (None, "auto"):
-        options["group_size"] = defaults.get("group_size")
+        options["group_steps"] = defaults.get("group_steps")
     else:
-        options["group_size"] = cfg.get("group_size")
+        options["group_steps"] = cfg.get("group_steps")
     return options
 
 

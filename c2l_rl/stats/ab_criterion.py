@@ -57,10 +57,10 @@ What is tested (choices that decide calibration and power; measured in
   power: a lag rejected by fewer than half of the trajectories is accepted, so weak invalid lags
   (far confounders when ``d >= 4``) pass. The first lag each trajectory accepts is kept as
   ``votes``. Each segment's default level is ``min(0.01, 10 / n_segment)`` and its block length is
-  shrunk to leave ``2 * MIN_BLOCKS`` blocks. Between the two, ``group_size`` pools that many
-  trajectories per vote: short trajectories (too little power alone) keep a fixed sample size per
-  test however many trajectories the dataset holds, so adding data adds votes, not resolution
-  against ``l``'s approximation error.
+  shrunk to leave ``2 * MIN_BLOCKS`` blocks. Between the two, ``group_steps`` pools consecutive
+  whole trajectories until each vote holds at least that many steps: short trajectories (too
+  little power alone) get a fixed sample size per test however many of them the dataset holds,
+  so more data adds votes, not resolution against ``l``'s approximation error.
 
 Default level: ``alpha = min(0.01, 10 / n)`` per lag, ``n`` the number of pairs (the C2L
 authors' ``10 / n``, capped). The procedure stops at the first lag it does not reject, so its
@@ -543,7 +543,7 @@ def find_valid_iv(
     keys: dict[str, NestedKey] | None = None,
     aggregate: str = "pooled",
     segment_length: int | None = None,
-    group_size: int | None = None,
+    group_steps: int | None = None,
     max_rejection_share: float = 0.5,
     seed: int | None = None,
 ) -> "IVSearchResult | IVVoteResult":
@@ -579,10 +579,9 @@ def find_valid_iv(
             (see the module docstring); returns an :class:`IVVoteResult`.
         segment_length: with ``aggregate="episodes"``, cut trajectories into segments of this
             many steps, one vote each (``None``: whole trajectories).
-        group_size: with ``aggregate="episodes"``, pool about this many consecutive trajectories
-            per vote: the ``N`` trajectories are split into ``max(1, round(N / group_size))``
-            groups of near-equal size (``None``: one trajectory per vote). Excludes
-            ``segment_length``.
+        group_steps: with ``aggregate="episodes"``, pool consecutive whole trajectories into
+            groups of at least this many steps, one vote each (a last, shorter group joins the one
+            before it; ``None``: one trajectory per vote). Excludes ``segment_length``.
         max_rejection_share: with ``aggregate="episodes"``, a lag is accepted when at most this
             share of the segments reject it. Defaults to ``0.5`` (a majority accepts).
         seed: seeds the random features; the same seed reproduces every number.
@@ -619,12 +618,12 @@ def find_valid_iv(
         if aggregate != "episodes":
             raise ValueError("segment_length only applies with aggregate='episodes'.")
         segment_length = _check_int("segment_length", segment_length, max_lag + 2)
-    if group_size is not None:
+    if group_steps is not None:
         if aggregate != "episodes":
-            raise ValueError("group_size only applies with aggregate='episodes'.")
+            raise ValueError("group_steps only applies with aggregate='episodes'.")
         if segment_length is not None:
-            raise ValueError("give either segment_length (split trajectories) or group_size (pool them), not both.")
-        group_size = _check_int("group_size", group_size, 1)
+            raise ValueError("give either segment_length (split trajectories) or group_steps (pool them), not both.")
+        group_steps = _check_int("group_steps", group_steps, 1)
     if isinstance(max_rejection_share, bool) or not isinstance(max_rejection_share, (int, float)) \
             or not 0.0 <= float(max_rejection_share) < 1.0:
         raise ValueError(f"max_rejection_share must be in [0, 1); got {max_rejection_share!r}.")
@@ -642,7 +641,7 @@ def find_valid_iv(
             warnings.warn(_ALL_REJECTED.format(what="every lag 1..%d was rejected at alpha=%g" % (max_lag, result.alpha)),
                           stacklevel=2)
         return result
-    result = _vote(table, segment_length=segment_length, group_size=group_size,
+    result = _vote(table, segment_length=segment_length, group_steps=group_steps,
                    max_rejection_share=float(max_rejection_share), seed=seed, **search)
     if result.lag is None:
         warnings.warn(_ALL_REJECTED.format(
@@ -707,7 +706,7 @@ class IVVoteResult:
         skipped: segments too short to test (fewer pairs or blocks than a test needs).
         segment_length: steps per segment (``None``: whole trajectories).
         max_rejection_share: the acceptance rule's threshold.
-        group_size: trajectories pooled per segment (``None``: one).
+        group_steps: least steps per group of pooled trajectories (``None``: one trajectory per vote).
     """
 
     lag: int | None
@@ -716,7 +715,7 @@ class IVVoteResult:
     skipped: int
     segment_length: int | None
     max_rejection_share: float
-    group_size: int | None = None
+    group_steps: int | None = None
 
     @property
     def lags(self) -> list[int]:
@@ -764,18 +763,30 @@ class IVVoteResult:
         chosen = "None (no segment accepted a lag)" if self.lag is None else str(self.lag)
         return (
             f"IVVoteResult(lag={chosen}, segments={len(self.segment_results)}, skipped={self.skipped}, "
-            f"segment_length={self.segment_length}, group_size={self.group_size}, "
+            f"segment_length={self.segment_length}, group_steps={self.group_steps}, "
             f"max_rejection_share={self.max_rejection_share:g})\n" + self.table()
         )
 
 
-def _group_table(table: EpisodeTable, group_size: int) -> list[EpisodeTable]:
-    """``max(1, round(E / group_size))`` tables of consecutive whole episodes, of near-equal counts."""
+def _group_table(table: EpisodeTable, group_steps: int) -> list[EpisodeTable]:
+    """Tables of consecutive whole episodes holding >= ``group_steps`` steps each (the remainder joins the last)."""
+    lengths = table.episode_lengths.tolist()
     starts = (torch.cumsum(table.episode_lengths, 0) - table.episode_lengths).tolist()
-    groups = np.array_split(np.arange(table.num_episodes), max(1, round(table.num_episodes / group_size)))
+    groups, current, steps = [], [], 0
+    for episode, length in enumerate(lengths):
+        current.append(episode)
+        steps += length
+        if steps >= group_steps:
+            groups.append(current)
+            current, steps = [], 0
+    if current:
+        if groups:
+            groups[-1].extend(current)
+        else:
+            groups.append(current)
     pieces = []
     for episodes in groups:
-        first, last = int(episodes[0]), int(episodes[-1])
+        first, last = episodes[0], episodes[-1]
         rows = slice(starts[first], starts[last] + int(table.episode_lengths[last]))
         pieces.append(EpisodeTable(
             observation=table.observation[rows], action=table.action[rows], episode=table.episode[rows] - first,
@@ -808,9 +819,9 @@ def _segment_block_length(num_steps: int, max_lag: int) -> int:
     return max(5, min(max(50, 5 * max_lag), usable // (2 * MIN_BLOCKS)))
 
 
-def _vote(table: EpisodeTable, *, segment_length, group_size, max_rejection_share, seed, block_length,
+def _vote(table: EpisodeTable, *, segment_length, group_steps, max_rejection_share, seed, block_length,
           **search) -> IVVoteResult:
-    pieces = _group_table(table, group_size) if group_size is not None else _split_table(table, segment_length)
+    pieces = _group_table(table, group_steps) if group_steps is not None else _split_table(table, segment_length)
     seeds = np.random.SeedSequence(seed).generate_state(len(pieces))
     results, skipped = [], 0
     for piece, piece_seed in zip(pieces, seeds):
@@ -833,4 +844,4 @@ def _vote(table: EpisodeTable, *, segment_length, group_size, max_rejection_shar
     shares = np.mean([[t.reject for t in r.tests] for r in results], axis=0)
     lag = next((k + 1 for k, share in enumerate(shares) if share <= max_rejection_share), None)
     return IVVoteResult(lag=lag, votes=votes, segment_results=tuple(results), skipped=skipped,
-                        segment_length=segment_length, max_rejection_share=max_rejection_share, group_size=group_size)
+                        segment_length=segment_length, max_rejection_share=max_rejection_share, group_steps=group_steps)

@@ -14,14 +14,14 @@ scale: 0.5
 max_lag: 6
 regression: auto            # l(.): linear | nonlinear | auto (stage1_defaults below)
 aggregate: auto             # pooled (one test on all pairs) | episodes (one test per trajectory, plurality) | auto
-group_size: null            # with aggregate=episodes: trajectories pooled per vote (auto: from stage1_defaults)
+group_steps: null           # with aggregate=episodes: pool trajectories into votes of >= this many steps (auto: stage1_defaults)
 # Per env, measured with the shipped experts (d = 3; see RESULTS.md, T1): a nonparametric l is never
 # exact, and on all pairs pooled its error is detected at every lag; per trajectory it is not.
 stage1_defaults:
   Linear: {regression: linear, aggregate: pooled}
   LunarLanderContinuous: {regression: linear, aggregate: episodes}
-  HalfCheetahBullet: {regression: linear, aggregate: episodes}
-  AntBullet: {regression: linear, aggregate: episodes, group_size: 10}
+  HalfCheetahBullet: {regression: linear, aggregate: episodes, group_steps: 1500}
+  AntBullet: {regression: linear, aggregate: episodes, group_steps: 3000}
 alpha: null                 # null = find_valid_iv's default level
 # Stage II
 methods: [bc, c2l_star, c2l]

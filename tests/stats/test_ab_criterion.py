@@ -272,9 +272,9 @@ def test_segments_split_trajectories_and_short_ones_are_skipped():
         (dict(aggregate="episodes", segment_length=3), "segment_length must be an integer >= 4"),
         (dict(aggregate="episodes", segment_length=20), "none of the .* segments is long enough"),
         (dict(aggregate="episodes", max_rejection_share=1.0), "max_rejection_share must be in"),
-        (dict(group_size=2), "group_size only applies with aggregate='episodes'"),
-        (dict(aggregate="episodes", group_size=0), "group_size must be an integer >= 1"),
-        (dict(aggregate="episodes", group_size=2, segment_length=100), "not both"),
+        (dict(group_steps=2), "group_steps only applies with aggregate='episodes'"),
+        (dict(aggregate="episodes", group_steps=0), "group_steps must be an integer >= 1"),
+        (dict(aggregate="episodes", group_steps=2, segment_length=100), "not both"),
     ],
 )
 def test_invalid_vote_arguments_raise(kwargs, match):
@@ -295,15 +295,18 @@ def test_a_lag_is_accepted_when_at_most_the_given_share_of_trajectories_rejects_
 
 def test_groups_pool_whole_trajectories_per_vote_and_regain_the_power_single_trajectories_lack():
     """Same data as above: one trajectory per vote accepts the weak invalid lag 2; votes over
-    groups of 5 trajectories (2 groups) have the pooled test's power and find d - 1 = 3."""
+    groups of >= 2500 steps (2 groups of 5 trajectories) have the pooled test's power: d - 1 = 3."""
     data = linear_tcn(10, 500, 4, "laplace", seed=2)
-    grouped = find_valid_iv(data, max_lag=5, aggregate="episodes", group_size=5, seed=0)
-    assert isinstance(grouped, IVVoteResult) and grouped.group_size == 5
+    grouped = find_valid_iv(data, max_lag=5, aggregate="episodes", group_steps=2500, seed=0)
+    assert isinstance(grouped, IVVoteResult) and grouped.group_steps == 2500
     assert len(grouped.segment_results) == 2 and grouped.skipped == 0
     assert grouped.lag == 3, grouped
     pooled = find_valid_iv(data, max_lag=5, seed=0)
     assert grouped.num_pairs == pooled.num_pairs  # every lagged pair once, none across trajectories
-    # group counts: round(N / group_size) groups of near-equal size
-    assert len(find_valid_iv(data, max_lag=5, aggregate="episodes", group_size=4, seed=0).segment_results) == 2
-    assert len(find_valid_iv(data, max_lag=5, aggregate="episodes", group_size=30, seed=0).segment_results) == 1
-    assert "group_size=5" in repr(grouped)
+    def group_pairs(group_steps):  # lag-1 pairs per group
+        result = find_valid_iv(data, max_lag=5, aggregate="episodes", group_steps=group_steps, seed=0)
+        return [r.num_pairs[0] for r in result.segment_results]
+
+    assert group_pairs(2000) == [4 * 498, 6 * 498]  # 4 + 4 trajectories, the last 2 join the second group
+    assert group_pairs(30000) == [10 * 498] and group_pairs(1) == [498] * 10
+    assert "group_steps=2500" in repr(grouped)

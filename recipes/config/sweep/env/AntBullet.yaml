@@ -6,9 +6,9 @@ scale: 0.5            # a strong confounder; clipping at the bounds only touches
 max_steps: 1000       # the env's own limit
 num_envs: 5           # SerialEnv of 5 envs collecting together
 regression: linear    # Stage I's l(.) (measured choice, RESULTS.md T1)
-aggregate: episodes   # votes over groups of trajectories:
-group_size: 10        # 10 trajectories per test (probe, quick datasets, d = 2 and 3, N = 10/30/50, 3 reps:
-                      # 18/18 exact; pooled nonlinear 7/18, groups of 10 with the nonlinear l 6/18)
+aggregate: episodes   # votes over groups of whole trajectories,
+group_steps: 3000     # >= 3000 steps each (probe on quick datasets, 300-step episodes, d = 2 and 3, N = 10/30/50,
+                      # 3 reps: 18/18 exact; pooled nonlinear l 7/18, these groups with the nonlinear l 6/18)
 actor:
   hidden_sizes: [256, 256]
 discriminator:

@@ -6,7 +6,10 @@ scale: 0.5            # a strong confounder; clipping at the bounds only touches
 max_steps: 1000       # the env's own limit
 num_envs: 5           # SerialEnv of 5 envs collecting together
 regression: linear    # Stage I's l(.) (measured choice, RESULTS.md T1)
-aggregate: episodes   # one test per trajectory, plurality vote
+aggregate: episodes   # votes over groups of whole trajectories,
+group_steps: 1500     # >= 1500 steps each (probe on quick datasets, 300-step episodes, d = 2 and 3, N = 10/30/50,
+                      # 3 reps: 18/18 exact; one 300-step trajectory per vote: lag 1 every time, groups of
+                      # 3000 steps: 4/18; full 1000-step episodes one per vote: 9/10 at d = 3, N = 10)
 actor:
   hidden_sizes: [256, 256]
 discriminator:
