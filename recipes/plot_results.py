@@ -233,7 +233,7 @@ def plot_policy(by_env: dict, setting: str, out: Path, *, mse_key: str, methods=
     fig, axes = _panels(len(envs), rows=2, width=3.8, height=3.0)
     styles = [(setting, "-", "")]
     if compare_setting:
-        styles = [(setting, "-", " (d=2)"), (compare_setting, "--", " (d=3, 'New')")]
+        styles = [(setting, "-", " (d=2)"), (compare_setting, "--", " (d=3)")]
     for col, env in enumerate(envs):
         rows = by_env[env]
         for metric_row, metric in enumerate((mse_key, return_key(env))):
