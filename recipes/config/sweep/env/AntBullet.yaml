@@ -8,7 +8,7 @@ num_envs: 5           # SerialEnv of 5 envs collecting together
 regression: linear    # Stage I's l(.) (measured choice, RESULTS.md T1)
 aggregate: episodes   # votes over groups of whole trajectories,
 group_steps: 3000     # >= 3000 steps each (probe on quick datasets, 300-step episodes, d = 2 and 3, N = 10/30/50,
-                      # 3 reps: 18/18 exact; pooled nonlinear l 7/18, these groups with the nonlinear l 6/18)
+                      # 3 reps: 18/18 exact; pooled nonlinear l 9/18, these groups with the nonlinear l 10/18)
 actor:
   hidden_sizes: [256, 256]
 discriminator:
