@@ -768,48 +768,46 @@ class IVVoteResult:
         )
 
 
+def _sub_table(table: EpisodeTable, rows: slice, episode_lengths: list[int]) -> EpisodeTable:
+    """The rows ``rows`` of ``table`` as a table of consecutive episodes with these lengths (in order)."""
+    lengths = torch.tensor(episode_lengths, dtype=torch.int64)
+    return EpisodeTable(
+        observation=table.observation[rows], action=table.action[rows],
+        episode=torch.repeat_interleave(torch.arange(lengths.numel()), lengths),
+        step=torch.cat([torch.arange(n) for n in episode_lengths]),
+        source_index=table.source_index[rows], episode_lengths=lengths,
+    )
+
+
 def _group_table(table: EpisodeTable, group_steps: int) -> list[EpisodeTable]:
     """Tables of consecutive whole episodes holding >= ``group_steps`` steps each (the remainder joins the last)."""
-    lengths = table.episode_lengths.tolist()
-    starts = (torch.cumsum(table.episode_lengths, 0) - table.episode_lengths).tolist()
-    groups, current, steps = [], [], 0
-    for episode, length in enumerate(lengths):
-        current.append(episode)
-        steps += length
-        if steps >= group_steps:
+    groups, current = [], []
+    for length in table.episode_lengths.tolist():
+        current.append(length)
+        if sum(current) >= group_steps:
             groups.append(current)
-            current, steps = [], 0
+            current = []
     if current:
         if groups:
             groups[-1].extend(current)
         else:
             groups.append(current)
-    pieces = []
-    for episodes in groups:
-        first, last = episodes[0], episodes[-1]
-        rows = slice(starts[first], starts[last] + int(table.episode_lengths[last]))
-        pieces.append(EpisodeTable(
-            observation=table.observation[rows], action=table.action[rows], episode=table.episode[rows] - first,
-            step=table.step[rows], source_index=table.source_index[rows],
-            episode_lengths=table.episode_lengths[first:last + 1],
-        ))
+    pieces, start = [], 0
+    for lengths in groups:
+        pieces.append(_sub_table(table, slice(start, start + sum(lengths)), lengths))
+        start += sum(lengths)
     return pieces
 
 
 def _split_table(table: EpisodeTable, segment_length: int | None) -> list[EpisodeTable]:
     """One :class:`EpisodeTable` per trajectory, or per ``segment_length``-step segment of one."""
-    starts = torch.cumsum(table.episode_lengths, 0) - table.episode_lengths
-    pieces = []
-    for start, length in zip(starts.tolist(), table.episode_lengths.tolist()):
+    pieces, start = [], 0
+    for length in table.episode_lengths.tolist():
         size = length if segment_length is None else segment_length
         for offset in range(0, length, size):
-            rows = slice(start + offset, start + min(offset + size, length))
-            n = rows.stop - rows.start
-            pieces.append(EpisodeTable(
-                observation=table.observation[rows], action=table.action[rows],
-                episode=torch.zeros(n, dtype=torch.int64), step=torch.arange(n),
-                source_index=table.source_index[rows], episode_lengths=torch.tensor([n]),
-            ))
+            n = min(size, length - offset)
+            pieces.append(_sub_table(table, slice(start + offset, start + offset + n), [n]))
+        start += length
     return pieces
 
 
