@@ -22,4 +22,5 @@ minimax:              # as LunarLander's (probe there): 5e-5 leaves the game unc
   lr_schedule: linear
   discriminator_penalty: 1.0e-3
 resampling:
-  batch_size: 256    # x num_samples rows per step through a 256x256 MLP (1024 costs ~4x more CPU)
+  batch_size: 32     # pybullet envs in the rollout SerialEnv: each costs ~0.15 s to build (256 of them: ~35 s
+                     # per cell) while throughput is ~220 rollouts/s for any batch of 16-64 (one process)
