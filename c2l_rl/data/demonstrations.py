@@ -38,6 +38,7 @@ from torchrl.envs.transforms import Compose
 from torchrl.envs.utils import ExplorationType
 
 from c2l_rl.envs.registry import make_env
+from c2l_rl.envs.threads import keep_num_threads
 from c2l_rl.transforms.confounding import ConfoundingNoise
 
 __all__ = [
@@ -304,7 +305,8 @@ def collect_demonstrations(
         try:
             batches = _collect_until(collector, num_trajectories, progress=progress)
         finally:
-            collector.shutdown(close_env=owns_env)
+            with keep_num_threads():
+                collector.shutdown(close_env=owns_env)
     return _assemble(batches, num_trajectories)
 
 

@@ -19,6 +19,8 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from c2l_rl.envs.threads import keep_num_threads
+
 __all__ = ["resample_from_iv", "usable_iv_steps"]
 
 _MAX_SEED = 2**31 - 1
@@ -151,7 +153,8 @@ def resample_from_iv(
         states = _rollouts(env, policy, starts, lag, deterministic, observation_key)
     finally:
         if own_env:
-            env.close()
+            with keep_num_threads():
+                env.close()
     out = torch.zeros(n_traj, horizon, num_samples, obs.shape[-1], dtype=obs.dtype, device=obs.device)
     out[idx_n, idx_t] = states.to(device=obs.device, dtype=obs.dtype).reshape(idx_n.numel(), num_samples, -1)
     data.set(out_key, out)
