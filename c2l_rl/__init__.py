@@ -30,6 +30,7 @@ _EXPORTS: dict[str, str] = {
     "LinearSystemEnv": "c2l_rl.envs.linear",
     "restore_sim_state": "c2l_rl.envs.sim_state",
     "sim_state_dim": "c2l_rl.envs.sim_state",
+    "keep_num_threads": "c2l_rl.envs.threads",
     # transforms
     "ConfoundingNoise": "c2l_rl.transforms.confounding",
     "IVFinder": "c2l_rl.transforms.iv",
