@@ -115,6 +115,19 @@ def test_shipped_record_matches_weights(name):
         assert record["J_expert"]["mean"] > record["J_random"]["mean"]
 
 
+#: The issue's targets for the deterministic expert's mean return over 20 evaluation episodes.
+TARGET = {"LunarLanderContinuous": 200.0, "HalfCheetahBullet": 2000.0, "AntBullet": 2000.0}
+
+
+@pytest.mark.parametrize("name", GYM_ENVS)
+def test_shipped_expert_record_meets_its_target(name):
+    """The stored 20-episode evaluation (recipes/evaluate_expert.py --write) is at or above the target."""
+    _require_weights(name)
+    record = expert_record(name)
+    assert record["J_expert"]["episodes"] >= 20
+    assert record["J_expert"]["mean"] >= TARGET[name], record["J_expert"]["mean"]
+
+
 #: Shipped experts known to fall short of "clearly beats random" (none at present; add one with a reason).
 WEAK: dict[str, str] = {}
 
