@@ -56,8 +56,9 @@ def resample_from_iv(
 
     Cost: one restore and ``lag`` env steps per rollout. Measured (one thread, shared CPU):
     ~15-27k restores/s on ``make_env("Linear", batch_size=[1024])`` (its per-step noise draw
-    dominates), ~100 restores/s on LunarLander (a ``SerialEnv`` does not help in one process;
-    a ``ParallelEnv`` spreads the restores over cores).
+    dominates), ~100 rollouts/s on LunarLander and ~220 on HalfCheetah / Ant at lag 2 (a
+    ``SerialEnv`` does not help in one process, and each of its pybullet envs costs ~0.15 s to
+    build; a ``ParallelEnv`` spreads the restores over cores).
 
     Args:
         env: the simulator, restorable with ``env.reset(td, set_state=True)`` (every
