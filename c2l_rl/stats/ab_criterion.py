@@ -781,12 +781,13 @@ def _sub_table(table: EpisodeTable, rows: slice, episode_lengths: list[int]) -> 
 
 def _group_table(table: EpisodeTable, group_steps: int) -> list[EpisodeTable]:
     """Tables of consecutive whole episodes holding >= ``group_steps`` steps each (the remainder joins the last)."""
-    groups, current = [], []
+    groups, current, steps = [], [], 0
     for length in table.episode_lengths.tolist():
         current.append(length)
-        if sum(current) >= group_steps:
+        steps += length
+        if steps >= group_steps:
             groups.append(current)
-            current = []
+            current, steps = [], 0
     if current:
         if groups:
             groups[-1].extend(current)

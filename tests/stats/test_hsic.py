@@ -246,18 +246,22 @@ def test_nystrom_level_at_small_alpha():
     assert 0.0045 <= rate <= 0.0165, f"nystrom: rejection rate {rate:.4f} under independence at alpha=0.01"
 
 
-@pytest.mark.parametrize("method", ["nystrom", "rff"])
 @pytest.mark.parametrize("make_pair", [_nonlinear_pair, _linear_pair], ids=["nonlinear", "linear"])
-def test_feature_test_power_matches_exact(make_pair, method):
+def test_feature_test_power_matches_exact(make_pair):
+    # one exact test per sample, shared by both feature methods
     rng = np.random.default_rng(300)
-    exact, fast = [], []
+    methods = ("nystrom", "rff")
+    exact, fast = [], {m: [] for m in methods}
     for rep in range(300):
         x, y = make_pair(rng, 1000)
         exact.append(hsic_test(x, y, method="gamma", seed=rep).reject)
-        fast.append(hsic_test(x, y, method=method, seed=rep).reject)
-    power_exact, power_fast = np.mean(exact), np.mean(fast)
+        for method in methods:
+            fast[method].append(hsic_test(x, y, method=method, seed=rep).reject)
+    power_exact = np.mean(exact)
     assert 0.3 <= power_exact <= 0.8, f"alternative should be weak but detectable, exact power {power_exact:.3f}"
-    assert abs(power_fast - power_exact) <= 0.05, f"{method} power {power_fast:.3f} vs exact {power_exact:.3f}"
+    for method in methods:
+        power_fast = np.mean(fast[method])
+        assert abs(power_fast - power_exact) <= 0.05, f"{method} power {power_fast:.3f} vs exact {power_exact:.3f}"
 
 
 # --------------------------------------------------------------------------------------------------
