@@ -20,7 +20,7 @@ import torch
 
 from c2l_rl import evaluate_policy, format_summary, load_expert, summarize_demonstrations
 from c2l_rl._io import write_json_atomic
-from c2l_rl.training.methods import linear_gain_error, method_lag, train_policy
+from c2l_rl.training.methods import lag_source, linear_gain_error, method_lag, train_policy
 
 if __package__:  # python -m recipes.c2l, or imported as recipes.c2l
     from . import utils
@@ -29,8 +29,6 @@ else:  # python recipes/c2l.py: recipes/ is on sys.path
 
 #: Evaluation columns of the comparison table (all of ``PolicyEvaluation.as_dict()`` goes to the logger).
 TABLE_METRICS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "J", "J_std", "J_normalized")
-#: Methods that need the instrument Stage I finds (the baselines use lag 1, BC none).
-STAGE1_METHODS = ("c2l", "c2l_star")
 
 
 def run(cfg: dict) -> dict:
@@ -57,7 +55,7 @@ def run(cfg: dict) -> dict:
 
     # 2. Stage I: the nearest past state that passes the AB criterion (only if a method needs it).
     lag = None
-    if any(m in STAGE1_METHODS for m in cfg["methods"]):
+    if any(lag_source(m) == "stage1" for m in cfg["methods"]):
         search = utils.run_stage1(data, cfg, seed=seed)
         lag = search.lag
         print(f"\n== Stage I: valid instrument s_(t-k) with k = {lag} "
@@ -69,10 +67,11 @@ def run(cfg: dict) -> dict:
     expert_gain = expert.module.gain if env_name == "Linear" else None
     rows, bc_policy = [], None
     for method in cfg["methods"]:
-        if method in STAGE1_METHODS and lag is None:
+        given_lag = utils.true_lag(cfg["duration"]) if lag_source(method) == "true" else lag
+        if lag_source(method) == "stage1" and lag is None:
             print(f"skipping {method}: Stage I rejected every lag, so there is no instrument to use")
             continue
-        actor, log = train_policy(method, data, lag=lag, env_name=env_name, cfg=cfg, seed=seed,
+        actor, log = train_policy(method, data, lag=given_lag, env_name=env_name, cfg=cfg, seed=seed,
                                   env_kwargs=env_kwargs, bc_policy=bc_policy, logger=logger,
                                   progress=cfg["progress"])
         if method == "bc":
@@ -81,7 +80,7 @@ def run(cfg: dict) -> dict:
                                  seed=int(cfg["eval_seed"]), confounding=confounding, env_kwargs=env_kwargs,
                                  max_steps=int(cfg["eval_max_steps"]))
         metrics = result.as_dict()
-        row = {"method": method, "lag": None if method == "bc" else method_lag(method, lag)}
+        row = {"method": method, "lag": method_lag(method, given_lag)}
         row.update({key: metrics[key] for key in TABLE_METRICS if key in metrics})
         row["train_s"] = log.seconds
         if expert_gain is not None:

@@ -27,7 +27,7 @@ from c2l_rl import (
     summarize_demonstrations,
 )
 from c2l_rl._io import torch_save_atomic, write_json_atomic
-from c2l_rl.training.methods import METHODS, linear_gain_error, method_lag, train_policy
+from c2l_rl.training.methods import METHODS, lag_source, linear_gain_error, method_lag, train_policy
 
 if __package__:  # python -m recipes.imitate, or imported as recipes.imitate
     from . import utils
@@ -67,10 +67,12 @@ def run(cfg: dict) -> dict:
     print(format_summary(summarize_demonstrations(data)))
 
     lag = cfg["lag"]
-    if lag is None and method in ("c2l", "c2l_star"):
+    if lag is None and lag_source(method) == "stage1":
         search = utils.run_stage1(data, cfg, seed=seed)
         print(search)
         lag = search.lag
+    elif lag is None and lag_source(method) == "true":
+        lag = utils.true_lag(cfg["duration"])
     log_dir = utils.output_dir(f"outputs/imitate/{env_name}_{method}_seed{seed}")
     logger = utils.make_logger(cfg["logger"], name=f"{env_name}_{method}_seed{seed}", log_dir=log_dir, config=cfg)
     actor, log = train_policy(method, data, lag=lag, env_name=env_name, cfg=cfg, seed=seed, env_kwargs=env_kwargs,

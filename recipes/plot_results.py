@@ -17,7 +17,11 @@ Error bars of accuracies are ±1 binomial standard error ``sqrt(p (1 - p) / n)``
 panel shows the normalised return ``(J - J_random) / (J_expert - J_random)`` for the gym envs and
 the cost ``-J`` on a log axis for ``Linear`` (whose random-action return is so low that every
 policy normalises to ~1, and where an unstable learned gain costs ~1e9). On log axes a band
-whose lower edge ``mean - std`` is not positive is drawn down to ``mean / 10``. ``--tables FILE`` also writes the numbers as Markdown tables.
+whose lower edge ``mean - std`` is not positive is drawn down to ``mean / 10``. ``tables=FILE`` also writes
+the numbers as Markdown tables: per T2 setting the mean ± std table (:func:`policy_table`), then (``paired: true``, the default) each method
+against the baselines ``paired_baselines`` paired by seed: wins, mean difference and a bootstrap interval
+(:func:`paired_table`), and the evaluation standard error of the normalised return beside its spread over
+seeds (:func:`evaluation_noise_table`).
 
 Usage (a Hydra app; config ``recipes/config/plot_results.yaml``)::
 
@@ -38,6 +42,7 @@ from pathlib import Path
 import hydra
 import matplotlib
 
+from c2l_rl.aggregate import PairedDifference, paired_difference
 from c2l_rl.aggregate import mean_std as _mean_std
 
 if __package__:  # python -m recipes.plot_results, or imported as recipes.plot_results
@@ -50,13 +55,27 @@ else:  # python recipes/plot_results.py: recipes/ is on sys.path
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-ENV_ORDER = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet", "Linear")
-METHOD_ORDER = ("bc", "doubil", "residuil", "c2l", "c2l_star")
-METHOD_LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*"}
+ENV_ORDER = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet", "HalfCheetah-v5", "Hopper-v5", "Linear")
+METHOD_ORDER = ("bc", "doubil", "residuil", "c2l", "c2l_star", "dml_il", "dml_il_true")
+#: T2 settings with a table, in this order (config/sweep/policy/setting/).
+POLICY_SETTINGS = ("confounded", "unconfounded", "tcn2", "horizon5", "horizon10", "horizon20")
+METHOD_LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*",
+                 "dml_il": "DML-IL", "dml_il_true": "DML-IL (true k)"}
 METHOD_COLORS = {"bc": "tab:gray", "doubil": "tab:blue", "residuil": "tab:green", "c2l": "tab:orange",
-                 "c2l_star": "tab:red"}
+                 "c2l_star": "tab:red", "dml_il": "tab:purple", "dml_il_true": "tab:brown"}
 DISTRIBUTION_ORDER = ("normal", "uniform", "gamma", "exponential", "lognormal", "beta", "laplace", "student_t")
 TRAJECTORIES = (10, 20, 30, 40, 50)
+#: Action-error metrics the T2 figures can show.
+MSE_KEYS = ("mse_confounded", "mse_clean", "trajectory_error_confounded", "trajectory_error_clean")
+#: Metrics :func:`paired_table` compares; ``return`` stands for each env's :func:`return_key`.
+PAIRED_METRICS = MSE_KEYS + ("return", "J_normalized", "J", "cost", "gain_error")
+#: Metrics where a higher value is better (returns); every other metric is an error or a cost.
+HIGHER_IS_BETTER = ("J_normalized", "J")
+#: Default baselines of the paired tables: every other method is compared with each of them.
+PAIRED_BASELINES = ("bc", "doubil")
+#: Bootstrap of the paired tables' intervals: fixed, so the same rows always give the same table.
+BOOTSTRAP_SEED = 0
+NUM_BOOTSTRAP = 10_000
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -97,10 +116,18 @@ def ordered_envs(envs) -> list[str]:
     return [e for e in ENV_ORDER if e in envs] + sorted(e for e in envs if e not in ENV_ORDER)
 
 
-def iv_cells(rows: list[dict], *, duration=None, distribution=None, num_trajectories=None) -> dict:
-    """Rows of T1 grouped by cell coordinates ``(d, distribution, N)`` after filtering."""
+def confounder_weights(row: dict) -> str:
+    """A T1 row's k-TCN coefficients: ``ones`` (rows from before the field existed) or ``normalized``."""
+    return row.get("confounder_weights", "ones")
+
+
+def iv_cells(rows: list[dict], *, duration=None, distribution=None, num_trajectories=None,
+             weights: str = "ones") -> dict:
+    """Rows of T1 with the confounder ``weights`` grouped by cell coordinates ``(d, distribution, N)`` after filtering."""
     cells = defaultdict(list)
     for r in rows:
+        if confounder_weights(r) != weights:
+            continue
         if duration is not None and r["duration"] != duration:
             continue
         if distribution is not None and r["distribution"] != distribution:
@@ -279,8 +306,13 @@ def _save(fig, out: Path) -> Path:
 
 
 # ----------------------------------------------------------------------------- tables
-def iv_table(by_env: dict) -> str:
-    """Markdown: exact / valid accuracy per cell (d, distribution, N), one column pair per env."""
+def iv_table(by_env: dict, *, weights: str = "ones") -> str:
+    """Markdown: exact / valid accuracy per cell (d, distribution, N), one column pair per env; only the
+    rows whose confounder has the k-TCN coefficients ``weights`` (empty string when there are none)."""
+    by_env = {e: [r for r in rows if confounder_weights(r) == weights] for e, rows in by_env.items()}
+    by_env = {e: rows for e, rows in by_env.items() if rows}
+    if not by_env:
+        return ""
     envs = ordered_envs(by_env)
     keys = sorted({(r["duration"], r["distribution"], r["num_trajectories"]) for e in envs for r in by_env[e]},
                   key=lambda k: (k[0], DISTRIBUTION_ORDER.index(k[1]) if k[1] in DISTRIBUTION_ORDER else 99, k[2]))
@@ -289,7 +321,7 @@ def iv_table(by_env: dict) -> str:
     for key in keys:
         cells = []
         for env in envs:
-            group = iv_cells(by_env[env]).get(key, [])
+            group = iv_cells(by_env[env], weights=weights).get(key, [])
             for flag in ("exact", "valid"):
                 p, _, n = rate([r[flag] for r in group])
                 cells.append("–" if n == 0 else f"{p:.0%} ({n})")
@@ -327,13 +359,180 @@ def policy_table(by_env: dict, setting: str, *, mse_key: str) -> str:
         lags = []
         for n in ns:
             found = sorted({(r["seed"], r.get("stage1_lag")) for r in rows
-                            if r["method"] in ("c2l", "c2l_star") and r["num_trajectories"] == n and "stage1_lag" in r})
+                            if r["num_trajectories"] == n and "stage1_lag" in r})
             counts = defaultdict(int)
             for _, lag in found:
                 counts[lag] += 1
             lags.append(", ".join(f"k={k}: {c}" for k, c in sorted(counts.items(), key=lambda kv: str(kv[0]))) or "–")
         if any(x != "–" for x in lags):
-            lines += ["", "Stage I lag used by C2L / C2L* (seeds): " + "; ".join(f"N={n}: {x}" for n, x in zip(ns, lags))]
+            users = " / ".join(METHOD_LABELS.get(m, m) for m in _methods(r for r in rows if "stage1_lag" in r))
+            lines += ["", f"Stage I lag used by {users} (seeds): " + "; ".join(f"N={n}: {x}" for n, x in zip(ns, lags))]
+    return "\n".join(lines)
+
+
+def _methods(rows) -> list[str]:
+    """The methods of ``METHOD_ORDER`` that have at least one of ``rows`` (any status), in that order."""
+    found = {r["method"] for r in rows}
+    return [m for m in METHOD_ORDER if m in found]
+
+
+def _format(value: float) -> str:
+    """A number with 3 significant digits (ASCII minus, so the tables parse back), ``–`` for nan."""
+    return "–" if not math.isfinite(value) else f"{value:.3g}"
+
+
+def ok_values(rows: list[dict], metric: str) -> dict[tuple[str, int], dict[int, float]]:
+    """``{(method, N): {seed: value}}`` of the ``status == ok`` rows whose ``metric`` is a finite number.
+
+    Raises:
+        ValueError: two ok rows share (method, N, seed), e.g. rows of two sweeps copied into one folder.
+    """
+    values = defaultdict(dict)
+    for r in rows:
+        value = metric_value(r, metric) if r.get("status") == "ok" else None
+        if value is None or not math.isfinite(float(value)):
+            continue
+        cell = values[(r["method"], r["num_trajectories"])]
+        if r["seed"] in cell:
+            raise ValueError(f"{r['env']} {r['setting']} {r['method']} N={r['num_trajectories']}: two ok rows "
+                             f"for seed {r['seed']} ({r.get('_path', '?')}); keep one row per seed.")
+        cell[r["seed"]] = float(value)
+    return dict(values)
+
+
+def paired_comparison(a: dict[int, float], b: dict[int, float], *, seed: int = BOOTSTRAP_SEED,
+                      num_bootstrap: int = NUM_BOOTSTRAP, confidence: float = 0.95) -> PairedDifference | None:
+    """:func:`c2l_rl.aggregate.paired_difference` of ``a - b`` over the seeds both ``{seed: value}`` hold.
+
+    Unlike ``paired_difference`` it takes one pair (the difference itself; no std, no interval) and gives
+    ``None`` for no common seed, so a table can show cells where a method failed on most seeds.
+    """
+    seeds = sorted(set(a) & set(b))
+    if len(seeds) >= 2:
+        return paired_difference([a[s] for s in seeds], [b[s] for s in seeds], seed=seed,
+                                 num_bootstrap=num_bootstrap, confidence=confidence)
+    if not seeds:
+        return None
+    diff = a[seeds[0]] - b[seeds[0]]
+    return PairedDifference(mean=diff, std=math.nan, ci_low=math.nan, ci_high=math.nan, confidence=confidence,
+                            wins=int(diff > 0), ties=int(diff == 0), losses=int(diff < 0), num_pairs=1)
+
+
+def _check_paired_args(metric: str, baselines) -> tuple[str, ...]:
+    if metric not in PAIRED_METRICS:
+        raise ValueError(f"metric must be one of {', '.join(PAIRED_METRICS)}, got {metric!r}.")
+    if isinstance(baselines, str):
+        raise ValueError(f"baselines must be a sequence of method names, got the string {baselines!r}.")
+    baselines = tuple(baselines)
+    unknown = [b for b in baselines if b not in METHOD_ORDER]
+    if unknown or not baselines:
+        raise ValueError(f"baselines must be one or more of {', '.join(METHOD_ORDER)}, got {list(baselines)!r}.")
+    return baselines
+
+
+def paired_table(by_env: dict, setting: str, *, metric: str, baselines=PAIRED_BASELINES, seed: int = BOOTSTRAP_SEED,
+                 num_bootstrap: int = NUM_BOOTSTRAP, confidence: float = 0.95) -> str:
+    """Markdown: each method against each baseline, paired by seed, per (env, N).
+
+    A pair is a seed where both the method and the baseline ran (``status == ok``) and have a finite
+    ``metric``; failed seeds drop out of the pair count. Columns: ``wins/pairs`` (a win is a seed where the
+    method is better: lower MSE / gain error / cost, higher return; ties are noted), the mean paired
+    difference ``method - baseline`` and its percentile bootstrap interval (:func:`paired_comparison`,
+    bootstrap seed ``seed``: reproducible). A baseline is not compared with a baseline listed before it
+    (``doubil`` vs ``bc`` is shown, its mirror ``bc`` vs ``doubil`` is not).
+
+    Args:
+        by_env: ``{env: rows}`` of :func:`load_sweep`.
+        setting: the T2 setting (``confounded``, ``unconfounded``, ``tcn2``).
+        metric: one of :data:`PAIRED_METRICS`; ``return`` is each env's :func:`return_key`. Envs with no
+            value of the metric (``gain_error`` outside ``Linear``) are left out.
+        baselines: methods of :data:`METHOD_ORDER` to compare against.
+
+    Raises:
+        ValueError: an unknown metric or baseline.
+    """
+    baselines = _check_paired_args(metric, baselines)
+    lines = []
+    for env in ordered_envs(by_env):
+        key = return_key(env) if metric == "return" else metric
+        rows = [r for r in by_env[env] if r["setting"] == setting]
+        values = ok_values(rows, key)
+        if not values:
+            continue
+        methods = _methods(rows)
+        bases = [b for b in baselines if b in methods]
+        if not bases:
+            continue
+        higher = key in HIGHER_IS_BETTER
+        ns = sorted({r["num_trajectories"] for r in rows})
+        better = "higher" if higher else "lower"
+        lines += [f"\n**{env}, {setting}: `{key}`, method − baseline paired by seed** ({better} is better; "
+                  f"percentile bootstrap CI, {num_bootstrap} resamples, seed {seed})\n",
+                  f"| method | baseline | N | wins/pairs | mean difference | {confidence:.0%} CI |",
+                  "|---|---|---|---|---|---|"]
+        for base in bases:
+            for method in methods:
+                if method == base or (method in baselines and baselines.index(method) < baselines.index(base)):
+                    continue
+                for n in ns:
+                    if not any(r["method"] == method and r["num_trajectories"] == n for r in rows):
+                        continue
+                    result = paired_comparison(values.get((method, n), {}), values.get((base, n), {}), seed=seed,
+                                               num_bootstrap=num_bootstrap, confidence=confidence)
+                    if result is None:
+                        wins, mean, ci = "0/0", "–", "–"
+                    else:
+                        won = result.wins if higher else result.losses
+                        ties = f" ({result.ties} tied)" if result.ties else ""
+                        wins, mean = f"{won}/{result.num_pairs}{ties}", _format(result.mean)
+                        ci = "–" if result.num_pairs < 2 else f"[{_format(result.ci_low)}, {_format(result.ci_high)}]"
+                    lines.append(f"| {METHOD_LABELS[method]} | {METHOD_LABELS[base]} | {n} | {wins} | {mean} | {ci} |")
+    return "\n".join(lines)
+
+
+def evaluation_se(row: dict) -> float | None:
+    """Standard error of a row's ``J_normalized`` from its evaluation episodes, ``None`` where it lacks the entries.
+
+    ``J_std / sqrt(eval_episodes) / |J_expert - J_random|``: the return's std over the evaluation episodes
+    (``J_std``, population std as :func:`c2l_rl.evaluation.evaluate_policy` records it) over the square root
+    of their number (``row["settings"]["eval_episodes"]``), in normalised-return units.
+    """
+    episodes = (row.get("settings") or {}).get("eval_episodes")
+    needed = (row.get("J_std"), row.get("J_expert"), row.get("J_random"), episodes)
+    if any(v is None for v in needed) or row["J_expert"] == row["J_random"] or episodes < 1:
+        return None
+    return row["J_std"] / math.sqrt(episodes) / abs(row["J_expert"] - row["J_random"])
+
+
+def evaluation_noise_table(by_env: dict, setting: str) -> str:
+    """Markdown: the std of ``J_normalized`` over seeds beside the mean evaluation standard error, per cell.
+
+    For each (env, method, N) over its ``status == ok`` rows: ``seeds`` (rows with a ``J_normalized``), their
+    sample std (:func:`mean_std`), the mean of :func:`evaluation_se` over those rows (``(k of n)`` where only
+    k rows record ``J_std``), and whether that SE is below the seed std: ``yes`` means the spread over seeds
+    is more than the evaluation episodes' noise, i.e. more evaluation episodes would not tighten the cell.
+    """
+    lines = []
+    for env in ordered_envs(by_env):
+        rows = [r for r in by_env[env] if r["setting"] == setting]
+        values = ok_values(rows, "J_normalized")
+        if not values:
+            continue
+        lines += [f"\n**{env}, {setting}: evaluation noise of `J_normalized`** (SE = J_std / sqrt(eval_episodes) "
+                  "/ |J_expert − J_random| per row, averaged over the seeds)\n",
+                  "| method | N | seeds | seed std of J_norm | mean eval SE of J_norm | SE < seed std |",
+                  "|---|---|---|---|---|---|"]
+        for method in _methods(rows):
+            for n in sorted(n for m, n in values if m == method):
+                ok = [r for r in rows if r["method"] == method and r["num_trajectories"] == n
+                      and r.get("status") == "ok" and r["seed"] in values[(method, n)]]
+                _, seed_std = mean_std([r["J_normalized"] for r in ok])
+                ses = [se for se in map(evaluation_se, ok) if se is not None]
+                se, _ = mean_std(ses)
+                se_text = _format(se) + (f" ({len(ses)} of {len(ok)})" if ses and len(ses) < len(ok) else "")
+                flag = "–" if math.isnan(se) or math.isnan(seed_std) else ("yes" if se < seed_std else "no")
+                lines.append(f"| {METHOD_LABELS[method]} | {n} | {len(ok)} | {_format(seed_std)} | {se_text} "
+                             f"| {flag} |")
     return "\n".join(lines)
 
 
@@ -356,6 +555,7 @@ def run(cfg: dict) -> list[Path]:
     p, mse_key = cfg["profile"], cfg["mse_key"]
     if mse_key not in MSE_KEYS:
         raise ValueError(f"mse_key must be one of {', '.join(MSE_KEYS)}, got {mse_key!r}.")
+    baselines = _check_paired_args(mse_key, cfg.get("paired_baselines", PAIRED_BASELINES))
     for path in (
         plot_iv_trajectories(iv, out / f"iv_trajectories_{p}.png"),
         plot_iv_durations(iv, out / f"iv_durations_{p}.png"),
@@ -371,12 +571,24 @@ def run(cfg: dict) -> list[Path]:
     if cfg["tables"]:
         parts = [f"# Sweep tables (profile {p})\n"]
         if iv:
-            parts += ["## T1: identification accuracy, exact / valid (datasets)\n", iv_table(iv), "",
-                      "Cell wall times:\n", wall_times(iv), ""]
-        for setting in ("confounded", "unconfounded", "tcn2"):
+            parts += ["## T1: identification accuracy, exact / valid (datasets)\n", iv_table(iv), ""]
+            long_horizon = iv_table(iv, weights="normalized")
+            if long_horizon:
+                parts += ["## T1: DML-IL's long-horizon regime (c_j = 1/sqrt(d)), exact / valid (datasets)\n",
+                          long_horizon, ""]
+            parts += ["Cell wall times:\n", wall_times(iv), ""]
+        for setting in POLICY_SETTINGS:
             table = policy_table(policy, setting, mse_key=mse_key)
-            if table:
-                parts += [f"## T2: {setting}\n", table, ""]
+            if not table:
+                continue
+            parts += [f"## T2: {setting}\n", table, ""]
+            if cfg.get("paired", True):
+                paired = [paired_table(policy, setting, metric=m, baselines=baselines)
+                          for m in (mse_key, "return", "gain_error")]
+                parts += [f"### T2: {setting}, paired by seed\n", *[t for t in paired if t], ""]
+            noise = evaluation_noise_table(policy, setting)
+            if noise:
+                parts += [f"### T2: {setting}, evaluation noise vs seed spread\n", noise, ""]
         if policy:
             parts += ["Cell wall times:\n", wall_times(policy), ""]
         tables = Path(cfg["tables"])
@@ -387,10 +599,6 @@ def run(cfg: dict) -> list[Path]:
     if not written:
         print(f"no result rows under {cfg['results']}/{{iv,policy}}/{p}", file=sys.stderr)
     return written
-
-
-#: Action-error metrics the T2 figures can show.
-MSE_KEYS = ("mse_confounded", "mse_clean", "trajectory_error_confounded", "trajectory_error_clean")
 
 
 @hydra.main(config_path="config", config_name="plot_results", version_base=None)

@@ -109,6 +109,30 @@ def stable_hash(obj, length: int = 12) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 
+#: Evaluation seeds of different cells start this far apart (no evaluation draws more episodes than this).
+EVAL_SEED_STRIDE = 1000
+
+
+def evaluation_seed(base: int, *coordinates) -> int:
+    """The first evaluation-episode seed of one cell: ``base`` plus a stride-spaced offset drawn from the
+    cell's ``coordinates`` (e.g. env, setting, N and seed, but not the method).
+
+    Each (env, setting, N, seed) then evaluates on its own episodes, so the spread over seeds includes
+    the evaluation's own noise, while all methods of one (N, seed) meet the same episodes, which is
+    what makes their paired differences sharp. Offsets are below ``2**30``, far from the dataset seeds.
+
+    Examples:
+        >>> evaluation_seed(1000, "Linear", "confounded", 10, 0) == evaluation_seed(1000, "Linear", "confounded", 10, 0)
+        True
+        >>> evaluation_seed(1000, "Linear", "confounded", 10, 0) != evaluation_seed(1000, "Linear", "confounded", 10, 1)
+        True
+    """
+    if int(base) < 0:
+        raise ValueError(f"base must be a non-negative seed, got {base}.")
+    slots = (2**30 - int(base)) // EVAL_SEED_STRIDE
+    return int(base) + EVAL_SEED_STRIDE * (int(stable_hash(list(coordinates), 12), 16) % slots)
+
+
 def settings_of(cfg: Mapping, cell_keys: tuple[str, ...]) -> dict:
     """The config entries that determine a cell's numbers apart from the cell's own coordinates."""
     return {k: v for k, v in cfg.items() if k not in cell_keys and k not in EXECUTION_KEYS}
@@ -164,6 +188,12 @@ def file_lock(path: Path, *, timeout: float = 6 * 3600) -> Iterator[None]:
 
 
 # ----------------------------------------------------------------------------- datasets
+#: The k-TCN coefficients c_j of a sweep's confounder: ``ones`` (Swamy et al.: c_j = 1, the confounder's
+#: std grows as sqrt(d)) or ``normalized`` (DML-IL's long-horizon regime: c_j = 1/sqrt(d), an equal-weight
+#: average of the last d draws whose std does not depend on d).
+CONFOUNDER_WEIGHTS = ("ones", "normalized")
+
+
 @dataclass(frozen=True)
 class DatasetSpec:
     """Everything that determines one cached demonstration dataset.
@@ -184,11 +214,19 @@ class DatasetSpec:
     action_noise_scale: float = 0.0
     env_kwargs: dict = field(default_factory=dict)
     expert: str = ""
+    confounder_weights: str = "ones"
+
+    def __post_init__(self):
+        if self.confounder_weights not in CONFOUNDER_WEIGHTS:
+            raise ValueError(f"confounder_weights must be one of {', '.join(CONFOUNDER_WEIGHTS)}, "
+                             f"got {self.confounder_weights!r}.")
 
     @property
     def confounding(self) -> dict:
         """The ``confounding=`` argument of :func:`c2l_rl.collect_demonstrations`."""
         out = {"duration": self.duration, "distribution": self.distribution, "scale": self.scale}
+        if self.confounder_weights == "normalized":
+            out["weights"] = [self.duration ** -0.5] * self.duration
         if self.action_noise_scale:
             out["action_noise_scale"] = self.action_noise_scale
         return out
@@ -197,7 +235,8 @@ class DatasetSpec:
     def key(self) -> str:
         """A readable, unique directory name (the hash covers every field)."""
         noise = f"_e{self.action_noise_scale:g}" if self.action_noise_scale else ""
-        return (f"d{self.duration}_{self.distribution}_s{self.scale:g}{noise}_T{self.max_steps}"
+        weights = "" if self.confounder_weights == "ones" else f"_{self.confounder_weights}"
+        return (f"d{self.duration}{weights}_{self.distribution}_s{self.scale:g}{noise}_T{self.max_steps}"
                 f"_N{self.num_trajectories}_seed{self.seed}_{stable_hash(asdict(self), 8)}")
 
     def collect(self, *, progress: bool = False):
@@ -216,6 +255,7 @@ def dataset_spec(cfg: Mapping, *, duration: int, distribution: str, scale: float
         max_steps=int(cfg["max_steps"]), num_trajectories=int(cfg["max_trajectories"]), seed=int(seed),
         num_envs=int(cfg.get("num_envs", 1)), action_noise_scale=float(action_noise_scale),
         env_kwargs=env_kwargs, expert=expert_fingerprint(cfg["env"], env_kwargs),
+        confounder_weights=str(cfg.get("confounder_weights", "ones")),
     )
 
 

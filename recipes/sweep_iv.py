@@ -38,7 +38,7 @@ else:  # python recipes/sweep_iv.py: recipes/ is on sys.path
 log = logging.getLogger("sweep_iv")
 
 #: Config keys that are the cell's coordinates.
-CELL_KEYS = ("env", "duration", "distribution", "num_trajectories", "rep")
+CELL_KEYS = ("env", "duration", "confounder_weights", "distribution", "num_trajectories", "rep")
 #: Config keys that do not change a cell's numbers: the study that asked for it (studies share
 #: cells, e.g. d=3 normal N=50), and the shared env group's Stage II sections.
 IGNORED_KEYS = ("study", "actor", "discriminator", "train", "minimax", "resampling")
@@ -47,8 +47,10 @@ sweep_cells.register_sweep_groups("iv")
 
 
 def cell_name(cfg) -> str:
-    """The result file's stem: ``d3_normal_N20_rep4``."""
-    return f"d{cfg['duration']}_{cfg['distribution']}_N{cfg['num_trajectories']}_rep{cfg['rep']}"
+    """The result file's stem: ``d3_normal_N20_rep4`` (``d10_normalized_normal_N50_rep0`` for c_j = 1/sqrt(d))."""
+    weights = cfg.get("confounder_weights", "ones")
+    tag = "" if weights == "ones" else f"_{weights}"
+    return f"d{cfg['duration']}{tag}_{cfg['distribution']}_N{cfg['num_trajectories']}_rep{cfg['rep']}"
 
 
 def identify(cfg: dict) -> dict:

@@ -2,10 +2,12 @@
 
 One Hydra job is one cell ``(env, setting, method, N, seed)``: it loads (or collects once, for
 every ``N`` and method of the sweep) the seed's dataset, takes its first ``N`` trajectories, runs
-Stage I when the method needs the found lag (C2L, C2L*; cached per dataset and ``N``), trains the
+Stage I when the method needs the found lag (C2L, C2L*, DML-IL; cached per dataset and ``N``; the
+oracle ``dml_il_true`` gets the true ``d - 1``), trains the
 method with ``c2l_rl.training.methods.train_policy`` (C2L and DoubIL reuse the cell's BC policy,
 cached per dataset, ``N`` and seed) and evaluates it with ``c2l_rl.evaluate_policy`` against the
-clean expert. The JSON row holds the action MSE (clean and confounded rollouts), Swamy et al.'s
+clean expert on the cell's own evaluation episodes (``sweep_cells.evaluation_seed``: distinct per
+(env, setting, N, seed), shared by the methods). The JSON row holds the action MSE (clean and confounded rollouts), Swamy et al.'s
 trajectory error, the return ``J`` and the normalised return.
 
 Settings (the ``setting`` group): ``confounded`` (d = 3), ``unconfounded`` (no confounder, i.i.d.
@@ -37,7 +39,7 @@ import hydra
 import torch
 
 from c2l_rl import evaluate_policy, load_expert
-from c2l_rl.training.methods import METHODS, linear_gain_error, method_lag, train_policy
+from c2l_rl.training.methods import METHODS, lag_source, linear_gain_error, method_lag, train_policy
 from c2l_rl.training.networks import make_actor
 
 if __package__:  # python -m recipes.sweep_policy, or imported as recipes.sweep_policy
@@ -50,8 +52,6 @@ log = logging.getLogger("sweep_policy")
 
 #: Config keys that are the cell's coordinates.
 CELL_KEYS = ("env", "setting", "method", "num_trajectories", "seed")
-#: Methods that train on the lag Stage I finds (the baselines use lag 1).
-STAGE1_METHODS = ("c2l", "c2l_star")
 #: Methods that roll the BC policy out of the simulator.
 RESAMPLING_METHODS = ("c2l", "doubil")
 #: Evaluation entries kept in the row (the rest of PolicyEvaluation is the cell's own setting).
@@ -126,7 +126,9 @@ def learn_and_evaluate(cfg: dict) -> dict:
            "num_steps": int(data.get(("collector", "mask")).sum())}
 
     lag = None
-    if method in STAGE1_METHODS:
+    if lag_source(method) == "true":
+        lag = utils.true_lag(cfg["duration"])
+    elif lag_source(method) == "stage1":
         stage1 = stage1_lag(cfg, data, path, seed)
         lag = stage1["lag"]
         row.update(stage1_lag=lag, stage1_p_values=stage1["p_values"], stage1_s=stage1["seconds"])
@@ -150,10 +152,13 @@ def learn_and_evaluate(cfg: dict) -> dict:
     expert = load_expert(cfg["env"], **cfg["env_kwargs"])
     if cfg["env"] == "Linear":
         row["gain_error"] = linear_gain_error(actor, expert.module.gain)
+    eval_seed = sweep_cells.evaluation_seed(int(cfg["eval_seed"]), cfg["env"], cfg["setting"],
+                                            int(cfg["num_trajectories"]), seed)
+    row["eval_seed"] = eval_seed
     start = time.perf_counter()
     try:
         result = evaluate_policy(actor, cfg["env"], expert=expert, episodes=int(cfg["eval_episodes"]),
-                                 seed=int(cfg["eval_seed"]), confounding=spec.confounding,
+                                 seed=eval_seed, confounding=spec.confounding,
                                  env_kwargs=cfg["env_kwargs"], max_steps=int(cfg["max_steps"]))
     except ValueError as err:  # e.g. the Linear env refusing a non-finite action of a blown-up policy
         if "non-finite" not in str(err):

@@ -170,6 +170,20 @@ def confounding(cfg: Mapping) -> dict:
     return out
 
 
+def true_lag(duration: int) -> int:
+    """The smallest valid instrument lag ``d - 1`` of a ``d``-TCN confounder (lag 1 when ``d = 1``): the
+    lag the oracle methods (``dml_il_true``) are given.
+
+    Examples:
+        >>> true_lag(3), true_lag(1)
+        (2, 1)
+    """
+    duration = int(duration)
+    if duration < 1:
+        raise ValueError(f"duration must be >= 1, got {duration}.")
+    return max(1, duration - 1)
+
+
 def collect(
     env_name: str,
     num_trajectories: int,

@@ -59,7 +59,9 @@ __all__ = [
     "DEFAULT_CONFIG",
     "METHODS",
     "MethodSpec",
+    "LAG_SOURCES",
     "TrainContext",
+    "lag_source",
     "linear_gain_error",
     "make_rollout_env",
     "method_lag",
@@ -141,7 +143,8 @@ class MethodSpec:
     Attributes:
         name: the method's name in configs.
         trainer: ``trainer(ctx) -> (actor, log)``.
-        lag: ``"none"`` (no instrument), ``"one"`` (Swamy et al.'s lag 1) or ``"stage1"`` (the lag Stage I found).
+        lag: ``"none"`` (no instrument), ``"one"`` (Swamy et al.'s lag 1), ``"stage1"`` (the lag Stage I
+            found) or ``"true"`` (the true lag ``d - 1`` of the confounder, given by the caller: an oracle).
     """
 
     name: str
@@ -149,14 +152,17 @@ class MethodSpec:
     lag: str
 
 
+#: Where a method's instrument lag comes from (see :class:`MethodSpec`).
+LAG_SOURCES = ("none", "one", "stage1", "true")
+
 #: Registered methods, by name (``register_method`` adds one).
 METHODS: dict[str, MethodSpec] = {}
 
 
 def register_method(name: str, trainer: Trainer, *, lag: str = "stage1", replace: bool = False) -> MethodSpec:
     """Registers a method for :func:`train_policy` (see :class:`MethodSpec`)."""
-    if lag not in ("none", "one", "stage1"):
-        raise ValueError(f"lag must be 'none', 'one' or 'stage1', got {lag!r}.")
+    if lag not in LAG_SOURCES:
+        raise ValueError(f"lag must be one of {', '.join(map(repr, LAG_SOURCES))}, got {lag!r}.")
     if name in METHODS and not replace:
         raise ValueError(f"A method named {name!r} is already registered; pass replace=True to override it.")
     METHODS[name] = MethodSpec(name, trainer, lag)
@@ -164,15 +170,27 @@ def register_method(name: str, trainer: Trainer, *, lag: str = "stage1", replace
 
 
 def method_lag(method: str, lag: int | None) -> int | None:
-    """The instrument lag a method uses: 1 for the Swamy et al. baselines, Stage I's for C2L / C2L*, None for BC."""
+    """The instrument lag a method uses: 1 for the Swamy et al. baselines, ``lag`` (Stage I's, or the true
+    one for an oracle method) for C2L / C2L* / DML-IL, None for BC."""
     spec = _spec(method)
     if spec.lag == "none":
         return None
     if spec.lag == "one":
         return 1
     if lag is None:
-        raise ValueError(f"{method} needs the lag found by Stage I, but Stage I rejected every candidate lag.")
+        source = "the true lag d - 1" if spec.lag == "true" else "the lag found by Stage I"
+        raise ValueError(f"{method} needs {source}, but got lag=None (for Stage I: it rejected every candidate lag).")
     return lag
+
+
+def lag_source(method: str) -> str:
+    """Where ``method``'s lag comes from: one of :data:`LAG_SOURCES`.
+
+    Examples:
+        >>> lag_source("bc"), lag_source("residuil"), lag_source("c2l_star"), lag_source("dml_il_true")
+        ('none', 'one', 'stage1', 'true')
+    """
+    return _spec(method).lag
 
 
 def _spec(method: str) -> MethodSpec:
@@ -376,7 +394,7 @@ def _train_dml_il(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
 
 # dml_il takes Stage I's lag; dml_il_true is the same estimator given the true lag d - 1 (an oracle row)
 register_method("dml_il", _train_dml_il, lag="stage1")
-register_method("dml_il_true", _train_dml_il, lag="stage1")
+register_method("dml_il_true", _train_dml_il, lag="true")
 
 
 # --------------------------------------------------------------------------- helpers

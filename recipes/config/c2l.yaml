@@ -16,7 +16,7 @@ num_trajectories: 20
 duration: 3
 distribution: laplace
 # Stage II
-methods: [bc, c2l_star, c2l]   # any of bc, doubil, residuil, c2l, c2l_star
+methods: [bc, c2l_star, c2l]   # any of bc, doubil, residuil, c2l, c2l_star, dml_il, dml_il_true
 # evaluation (c2l_rl.evaluate_policy): episode i is seeded eval_seed + i
 eval_episodes: 5
 eval_seed: 1000

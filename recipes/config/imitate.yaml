@@ -6,9 +6,9 @@ defaults:
   - c2l
   - _self_
 
-method: c2l_star      # bc | doubil | residuil | c2l | c2l_star
+method: c2l_star      # bc | doubil | residuil | c2l | c2l_star | dml_il | dml_il_true
 data: null            # a dataset directory saved by recipes/collect_demos.py; null = collect one
-lag: null             # instrument lag for c2l / c2l_star; null = run Stage I
+lag: null             # instrument lag for c2l / c2l_star / dml_il; null = run Stage I (dml_il_true: d - 1)
 save_policy: null     # where to save the trained actor's state_dict
 
 hydra:

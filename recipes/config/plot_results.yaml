@@ -9,6 +9,8 @@ profile: quick            # results folder: <profile><tag>
 out: docs/figures         # folder of the PNG files
 mse_key: mse_confounded   # mse_confounded | mse_clean | trajectory_error_confounded | trajectory_error_clean
 tables: null              # also write Markdown tables to this file
+paired: true              # with tables: also the paired-by-seed comparisons with the baselines
+paired_baselines: [bc, doubil]  # methods every other method is compared with (paired tables)
 
 hydra:
   run:

@@ -27,3 +27,18 @@ resampling:             # C2L, DoubIL: rollouts of the BC policy from s_{t-k} (c
   num_samples: 2
   double_sample: true
   batch_size: null      # states restored per batched env; null = the library chooses (the env group sets it)
+dml:                    # DML-IL (methods dml_il, dml_il_true; c2l_rl.training.dml.train_dml_il). The policy uses train.*
+  history: 1            # H observations per window of the history policy (torchrl CatFrames); 1 = pi(s_t)
+  folds: 5              # cross-fitting folds, assigned per trajectory
+  mixture_components: 5 # Gaussian components of the first-stage density F(h | z)
+  num_samples: 8        # M sampled histories per step in the policy loss
+  score: dml            # dml | deepiv | orthogonal
+  unbiased: true        # U-statistic of the squared moment (needs num_samples >= 2)
+  nuisance:             # the fold models of F(h | z) and E[a | z], trained together (one batched model)
+    hidden_sizes: [64, 64]
+    activation: relu
+    steps: 2000
+    batch_size: 256
+    lr: 1.0e-3
+    weight_decay: 1.0e-5
+    lr_schedule: linear

@@ -14,6 +14,7 @@ defaults:
 # ---- the cell (swept by the study and profile groups, or on the command line)
 duration: 3               # d: every confounder acts on d consecutive actions; the valid lags are k >= d-1
 distribution: normal      # of the confounders u (c2l_rl.noise.DISTRIBUTIONS)
+confounder_weights: ones  # ones (c_j = 1) | normalized (c_j = 1/sqrt(d): DML-IL's long-horizon average)
 num_trajectories: 50      # N: the first N trajectories of the cell's dataset
 rep: 0                    # independent dataset index: dataset seed = seed + rep
 # ---- data (env, scale, max_steps, num_envs come from the env group)

@@ -13,13 +13,14 @@ defaults:
   - override hydra/launcher: joblib_local   # config/hydra/launcher/joblib_local.yaml
 
 # ---- the cell
-method: bc                # bc | doubil | residuil | c2l | c2l_star
+method: bc                # bc | doubil | residuil | c2l | c2l_star | dml_il | dml_il_true
 num_trajectories: 50      # N: the first N trajectories of the seed's dataset
 seed: 0                   # dataset seed, training seed
 # ---- data: the setting group sets duration and the two noise factors, the env group the base scale
 setting: custom
 duration: 3
 distribution: normal
+confounder_weights: ones  # ones (c_j = 1) | normalized (c_j = 1/sqrt(d): DML-IL's long-horizon average)
 confounder_factor: 1.0    # confounder std = scale * confounder_factor (0: unconfounded)
 action_noise_factor: 0.0  # i.i.d. action noise std e_t = scale * action_noise_factor
 max_trajectories: 50      # datasets are collected once at this N and reused for every smaller N

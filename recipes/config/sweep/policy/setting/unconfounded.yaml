@@ -10,4 +10,4 @@ action_noise_factor: 1.0
 hydra:
   sweeper:
     params:
-      method: bc,doubil,residuil,c2l,c2l_star
+      method: bc,doubil,residuil,c2l,c2l_star,dml_il,dml_il_true

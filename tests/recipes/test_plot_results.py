@@ -1,0 +1,177 @@
+"""The T2 tables of ``recipes/plot_results.py`` hold the numbers of the rows they are made from.
+
+A small synthetic sweep (one env, BC / DoubIL / C2L / DML-IL, N = 10 and 20, 5 seeds, two diverged runs) is
+written as JSON rows; ``plot_results.run`` makes the Markdown tables; the tests parse the table cells back and
+compare them with values computed here directly from the rows.
+"""
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from recipes import plot_results, sweep_cells
+
+ENV = "LunarLanderContinuous"
+METHODS = ("bc", "doubil", "c2l", "dml_il")
+NS = (10, 20)
+SEEDS = range(5)
+J_EXPERT, J_RANDOM, EPISODES = 80.0, -120.0, 4
+DIVERGED = {("c2l", 10, 3), ("doubil", 20, 1)}  # (method, N, seed) rows with status "diverged"
+NO_J_STD = {("dml_il", 20, 4)}  # an ok row without J_std: no evaluation SE
+
+
+def make_rows() -> list[dict]:
+    """The synthetic rows: MSE and normalised return drawn per cell, each method offset from BC."""
+    rng = np.random.default_rng(123)
+    offsets = {"bc": 0.0, "doubil": -0.05, "c2l": -0.08, "dml_il": 0.03}
+    rows = []
+    for method in METHODS:
+        for n in NS:
+            for seed in SEEDS:
+                row = {"sweep": "policy", "env": ENV, "setting": "confounded", "method": method,
+                       "num_trajectories": n, "seed": seed, "settings_hash": "h", "wall_s": 1.0,
+                       "settings": {"eval_episodes": EPISODES, "eval_seed": 1000}}
+                if (method, n, seed) in DIVERGED:  # finite but absurd numbers: only its status keeps it out
+                    rows.append({**row, "status": "diverged", "mse_confounded": 1e6, "mse_clean": 1e6,
+                                 "J_normalized": -1e6, "J": -1e8, "J_std": 1e3})
+                    continue
+                mse = 0.3 + offsets[method] + 0.1 * rng.random()
+                j_norm = 0.6 - offsets[method] + 0.2 * rng.random()
+                row.update(status="ok", mse_confounded=mse, mse_clean=mse / 2, J_expert=J_EXPERT, J_random=J_RANDOM,
+                           J=J_RANDOM + j_norm * (J_EXPERT - J_RANDOM), J_normalized=j_norm,
+                           J_std=5.0 + 20.0 * rng.random())
+                if (method, n, seed) in NO_J_STD:
+                    del row["J_std"]
+                rows.append(row)
+    return rows
+
+
+def parse_tables(markdown: str) -> dict[str, list[list[str]]]:
+    """``{bold heading: body rows (cells)}`` of every Markdown table in ``markdown`` that follows a bold heading."""
+    tables, heading = {}, None
+    for line in markdown.splitlines():
+        bold = re.match(r"^\*\*(.+?)\*\*", line)
+        if bold:
+            heading = bold.group(1)
+            tables[heading] = []
+        elif line.startswith("|") and heading is not None:
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            tables[heading].append(cells)
+    return {h: rows[2:] for h, rows in tables.items()}  # drop the header row and the |---| row
+
+
+def sig3(value: float) -> float:
+    return float(f"{value:.3g}")
+
+
+def ok_by_seed(rows, method, n, key) -> dict[int, float]:
+    return {r["seed"]: r[key] for r in rows if r["method"] == method and r["num_trajectories"] == n
+            and r["status"] == "ok" and key in r}
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    """``(rows, tables)``: the synthetic rows and the parsed Markdown tables ``run`` wrote from them."""
+    tmp_path = tmp_path_factory.mktemp("plot_results")
+    rows = make_rows()
+    folder = tmp_path / "results" / "policy" / "quick" / ENV
+    for r in rows:
+        sweep_cells.write_json_atomic(folder / f"{r['method']}_N{r['num_trajectories']}_seed{r['seed']}.json", r)
+    cfg = {"results": str(tmp_path / "results"), "profile": "quick", "out": str(tmp_path / "figures"),
+           "mse_key": "mse_confounded", "tables": str(tmp_path / "tables.md"), "paired": True,
+           "paired_baselines": ["bc", "doubil"]}
+    plot_results.run(cfg)
+    markdown = (tmp_path / "tables.md").read_text()
+    return rows, markdown, parse_tables(markdown)
+
+
+def _heading(tables, *parts) -> str:
+    found = [h for h in tables if all(p in h for p in parts)]
+    assert len(found) == 1, (parts, list(tables))
+    return found[0]
+
+
+@pytest.mark.parametrize(("key", "higher"), [("mse_confounded", False), ("J_normalized", True)])
+def test_paired_cells_match_the_rows(sweep, key, higher):
+    rows, _, tables = sweep
+    body = tables[_heading(tables, f"`{key}`", "paired by seed")]
+    cells = {(r[0], r[1], int(r[2])): r[3:] for r in body}
+    labels = plot_results.METHOD_LABELS
+    expected_keys = {(labels[m], labels[b], n) for b in ("bc", "doubil") for m in METHODS
+                     if m != b and not (m == "bc" and b == "doubil") for n in NS}  # bc vs doubil mirrors doubil vs bc
+    assert set(cells) == expected_keys
+    for method in METHODS:
+        for base in ("bc", "doubil"):
+            if (labels[method], labels[base], NS[0]) not in cells:
+                continue
+            for n in NS:
+                a, b = ok_by_seed(rows, method, n, key), ok_by_seed(rows, base, n, key)
+                seeds = sorted(set(a) & set(b))
+                diffs = np.array([a[s] - b[s] for s in seeds])
+                wins = int((diffs > 0).sum() if higher else (diffs < 0).sum())
+                won, mean, ci = cells[(labels[method], labels[base], n)]
+                assert won == f"{wins}/{len(seeds)}", (method, base, n)
+                assert float(mean) == sig3(diffs.mean()), (method, base, n)
+                low, high = (float(x) for x in ci.strip("[]").split(","))
+                assert low <= float(mean) <= high and low < high
+                assert sig3(diffs.min()) <= low and high <= sig3(diffs.max())  # bootstrap means stay in range
+    # The diverged rows leave the pairs: C2L at N = 10 has 4 seeds against BC, everything at N = 20 4 against DoubIL.
+    assert cells[("C2L", "BC", 10)][0].endswith("/4") and cells[("C2L", "BC", 20)][0].endswith("/5")
+    assert all(cells[(labels[m], "DoubIL", 20)][0].endswith("/4") for m in ("c2l", "dml_il"))
+
+
+def test_paired_tables_are_reproducible(sweep):
+    rows, markdown, _ = sweep
+    by_env = {ENV: rows}
+    again = plot_results.paired_table(by_env, "confounded", metric="mse_confounded")
+    assert again == plot_results.paired_table(by_env, "confounded", metric="mse_confounded")
+    assert again in markdown  # run() used the same default bootstrap seed
+
+
+def test_evaluation_noise_cells_match_the_rows(sweep):
+    rows, _, tables = sweep
+    body = tables[_heading(tables, "evaluation noise")]
+    labels = plot_results.METHOD_LABELS
+    assert [(r[0], int(r[1])) for r in body] == [(labels[m], n) for m in METHODS for n in NS]
+    for label, n, seeds, seed_std, se, flag in body:
+        method = next(m for m in METHODS if labels[m] == label)
+        ok = [r for r in rows if r["method"] == method and r["num_trajectories"] == int(n) and r["status"] == "ok"]
+        expected_std = np.std([r["J_normalized"] for r in ok], ddof=1)
+        ses = [r["J_std"] / math.sqrt(EPISODES) / abs(J_EXPERT - J_RANDOM) for r in ok if "J_std" in r]
+        assert int(seeds) == len(ok)
+        assert float(seed_std) == sig3(expected_std)
+        se_value, *rest = se.split(" ", 1)
+        assert float(se_value) == sig3(float(np.mean(ses))), (method, n)
+        assert rest == ([f"({len(ses)} of {len(ok)})"] if len(ses) < len(ok) else [])
+        assert flag == ("yes" if np.mean(ses) < expected_std else "no")
+    assert ("C2L", "10", "4") in {tuple(r[:3]) for r in body}  # the diverged seed is not counted
+
+
+def test_mean_std_table_matches_the_rows(sweep):
+    rows, _, tables = sweep
+    body = tables[f"{ENV}, confounded: `mse_confounded`"]  # the heading of the mean ± std table
+    cells = {r[0]: r[1:] for r in body}
+    bc = list(ok_by_seed(rows, "bc", 10, "mse_confounded").values())
+    assert cells["BC"][0] == f"{np.mean(bc):.3g} ± {np.std(bc, ddof=1):.2g}"
+    c2l = list(ok_by_seed(rows, "c2l", 10, "mse_confounded").values())
+    assert cells["C2L"][0] == f"{np.mean(c2l):.3g} ± {np.std(c2l, ddof=1):.2g} (1 failed)"
+    assert "DML-IL" in cells
+
+
+def test_paired_comparison_with_one_or_no_common_seed():
+    one = plot_results.paired_comparison({0: 1.0, 1: 2.0}, {1: 0.5, 2: 3.0})
+    assert (one.mean, one.num_pairs, one.wins, one.losses) == (1.5, 1, 1, 0) and math.isnan(one.ci_low)
+    assert plot_results.paired_comparison({0: 1.0}, {1: 1.0}) is None
+
+
+def test_paired_table_refuses_unknown_metrics_and_baselines():
+    by_env = {ENV: make_rows()}
+    with pytest.raises(ValueError, match="metric must be one of"):
+        plot_results.paired_table(by_env, "confounded", metric="mse")
+    with pytest.raises(ValueError, match="baselines must be one or more of"):
+        plot_results.paired_table(by_env, "confounded", metric="return", baselines=("bc", "gail"))
+    with pytest.raises(ValueError, match="sequence of method names"):
+        plot_results.paired_table(by_env, "confounded", metric="return", baselines="bc")
