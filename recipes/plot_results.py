@@ -47,10 +47,10 @@ from c2l_rl.aggregate import mean_std as _mean_std
 
 if __package__:  # python -m recipes.plot_results, or imported as recipes.plot_results
     from . import utils
-    from .sweep_cells import load_rows
+    from .sweep_cells import is_dirty, load_rows
 else:  # python recipes/plot_results.py: recipes/ is on sys.path
     import utils
-    from sweep_cells import load_rows
+    from sweep_cells import is_dirty, load_rows
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -94,11 +94,24 @@ def rate(flags: list[bool]) -> tuple[float, float, int]:
 
 
 # ----------------------------------------------------------------------------- loading
-def load_sweep(results: Path, sweep: str, profile: str) -> dict[str, list[dict]]:
-    """``{env: rows}`` of one sweep and profile; warns when an env mixes settings."""
+def load_sweep(results: Path, sweep: str, profile: str, *, include_dirty: bool = False,
+               envs=None) -> dict[str, list[dict]]:
+    """``{env: rows}`` of one sweep and profile; warns when an env mixes settings.
+
+    Rows computed from uncommitted code (``code`` ending in ``+dirty``) are left out unless
+    ``include_dirty``; ``envs`` (names) keeps only those envs.
+    """
     by_env = defaultdict(list)
+    dirty = 0
     for row in load_rows(Path(results) / sweep / profile):
+        if envs is not None and row["env"] not in envs:
+            continue
+        if is_dirty(row) and not include_dirty:
+            dirty += 1
+            continue
         by_env[row["env"]].append(row)
+    if dirty:
+        print(f"{sweep}/{profile}: left out {dirty} rows computed from uncommitted code (+dirty)", file=sys.stderr)
     for env, rows in by_env.items():
         by_group = defaultdict(set)  # T2 settings differ by design (their noise); T1 studies share one
         for r in rows:
@@ -546,12 +559,147 @@ def wall_times(by_env: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- main
+#: Methods DML-IL is compared with in :func:`dml_il_claims_table` (its paper's competitors, plus C2L*).
+DML_IL_RIVALS = ("bc", "residuil", "c2l_star")
+
+
+def _better_count(method: dict[int, float], rival: dict[int, float], higher_is_better: bool) -> str:
+    """``wins/pairs`` of ``method`` against ``rival`` over their common seeds (``–`` without one)."""
+    seeds = sorted(set(method) & set(rival))
+    if not seeds:
+        return "–"
+    sign = 1 if higher_is_better else -1
+    wins = sum(sign * (method[s] - rival[s]) > 0 for s in seeds)
+    return f"{wins}/{len(seeds)}"
+
+
+def dml_il_claims_table(by_env: dict, *, mse_key: str) -> str:
+    """Markdown: the DML-IL paper's claim "DML-IL is best in every env" checked on the rows.
+
+    One line per (env, setting, metric) that has ``dml_il`` rows, at the largest ``N`` they reach: DML-IL's
+    mean over its ok seeds, the method with the best mean among all but the oracle ``dml_il_true``,
+    DML-IL's rank among them, and its paired wins (per seed) against :data:`DML_IL_RIVALS`. The
+    horizon settings show whether its margin shrinks as the horizon grows. Empty without ``dml_il`` rows.
+    """
+    head = ("| env | setting | N | metric | DML-IL | best method (mean) | DML-IL rank | "
+            + " | ".join(f"wins vs {METHOD_LABELS[m]}" for m in DML_IL_RIVALS) + " |")
+    lines = [head, "|" + "---|" * (7 + len(DML_IL_RIVALS))]
+    for env in ordered_envs(by_env):
+        for setting in POLICY_SETTINGS:
+            rows = [r for r in by_env[env] if r["setting"] == setting]
+            ns = sorted({r["num_trajectories"] for r in rows if r["method"] == "dml_il"})
+            if not ns:
+                continue
+            n = ns[-1]
+            for metric in (mse_key, return_key(env)):
+                higher = metric in HIGHER_IS_BETTER
+                values = {m: v for (m, size), v in ok_values(rows, metric).items() if size == n}
+                if "dml_il" not in values:
+                    continue
+                means = {m: sum(v.values()) / len(v) for m, v in values.items() if v and m != "dml_il_true"}
+                ranked = sorted(means, key=lambda m: -means[m] if higher else means[m])
+                best = ranked[0]
+                wins = [_better_count(values["dml_il"], values.get(r, {}), higher) for r in DML_IL_RIVALS]
+                lines.append(f"| {env} | {setting} | {n} | `{metric}` | {_format(means['dml_il'])} | "
+                             f"{METHOD_LABELS[best]} ({_format(means[best])}) | "
+                             f"{ranked.index('dml_il') + 1} of {len(ranked)} | " + " | ".join(wins) + " |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def tables_markdown(iv: dict, policy: dict, *, profile: str, mse_key: str, baselines=PAIRED_BASELINES,
+                    paired: bool = True) -> str:
+    """Every Markdown table of one profile's rows: T1 accuracy, then per T2 setting the mean ± std table,
+    the paired comparisons with ``baselines`` and the evaluation-noise table, then the cell wall times."""
+    parts = []
+    if iv:
+        parts += ["## T1: identification accuracy, exact / valid (datasets)\n", iv_table(iv), ""]
+        long_horizon = iv_table(iv, weights="normalized")
+        if long_horizon:
+            parts += ["## T1: DML-IL's long-horizon regime (c_j = 1/sqrt(d)), exact / valid (datasets)\n",
+                      long_horizon, ""]
+        parts += ["Cell wall times:\n", wall_times(iv), ""]
+    for setting in POLICY_SETTINGS:
+        table = policy_table(policy, setting, mse_key=mse_key)
+        if not table:
+            continue
+        parts += [f"## T2: {setting}\n", table, ""]
+        if paired:
+            tables = [paired_table(policy, setting, metric=m, baselines=baselines)
+                      for m in (mse_key, "return", "gain_error")]
+            parts += [f"### T2: {setting}, paired by seed\n", *[t for t in tables if t], ""]
+        noise = evaluation_noise_table(policy, setting)
+        if noise:
+            parts += [f"### T2: {setting}, evaluation noise vs seed spread\n", noise, ""]
+    claims = dml_il_claims_table(policy, mse_key=mse_key)
+    if claims:
+        parts += ["## T2: DML-IL against its paper's claim (best in every env)\n", claims, ""]
+    if policy:
+        parts += ["Cell wall times:\n", wall_times(policy), ""]
+    return "\n".join(parts) + "\n"
+
+
+def block_name(*, profile: str, envs=None, mse_key: str = "mse_confounded") -> str:
+    """The name of a generated block: the options that regenerate it (:func:`block_options` reads them).
+
+    Examples:
+        >>> block_name(profile="quick", envs=["HalfCheetah-v5"])
+        'profile=quick envs=HalfCheetah-v5 mse_key=mse_confounded'
+        >>> block_options(block_name(profile="full"))
+        {'profile': 'full', 'envs': None, 'mse_key': 'mse_confounded'}
+    """
+    parts = [f"profile={profile}"] + ([f"envs={','.join(envs)}"] if envs else []) + [f"mse_key={mse_key}"]
+    return " ".join(parts)
+
+
+def block_options(name: str) -> dict:
+    """``{"profile", "envs", "mse_key"}`` from a :func:`block_name`."""
+    options = dict(part.split("=", 1) for part in name.split())
+    unknown = set(options) - {"profile", "envs", "mse_key"}
+    if "profile" not in options or unknown:
+        raise ValueError(f"not a plot_results block name: {name!r}")
+    envs = options.get("envs")
+    return {"profile": options["profile"], "envs": envs.split(",") if envs else None,
+            "mse_key": options.get("mse_key", "mse_confounded")}
+
+
+def block_markers(name: str) -> tuple[str, str]:
+    """The HTML comments that delimit a generated block ``name`` in a Markdown file."""
+    if not name or "-->" in name or "\n" in name:
+        raise ValueError(f"a block name must be a non-empty single line without '-->', got {name!r}.")
+    return f"<!-- BEGIN plot_results: {name} -->", f"<!-- END plot_results: {name} -->"
+
+
+def read_block(path: Path, name: str) -> str:
+    """The text between the markers of block ``name`` in ``path`` (see :func:`splice_block`)."""
+    text = Path(path).read_text()
+    begin, end = block_markers(name)
+    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+        raise ValueError(f"{path} must hold exactly one '{begin}' followed by one '{end}'.")
+    return text[text.index(begin) + len(begin):text.index(end)].strip("\n") + "\n"
+
+
+def splice_block(path: Path, name: str, content: str) -> None:
+    """Replaces the generated block ``name`` of the Markdown file ``path`` with ``content``.
+
+    The block is delimited by :func:`block_markers`; the rest of the file is kept as it is, so hand-written
+    prose and generated tables can sit side by side, and ``tests/test_results_md.py`` can check that the
+    committed tables are what the committed rows give.
+    """
+    read_block(path, name)  # validates the markers
+    text = Path(path).read_text()
+    begin, end = block_markers(name)
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    Path(path).write_text(f"{head}{begin}\n{content.strip(chr(10))}\n{end}{tail}")
+
+
 def run(cfg: dict) -> list[Path]:
     """Draws every figure the rows allow and, with ``tables``, writes the Markdown tables; returns the paths."""
     out = Path(cfg["out"])
     written = []
-    iv = load_sweep(Path(cfg["results"]), "iv", cfg["profile"])
-    policy = load_sweep(Path(cfg["results"]), "policy", cfg["profile"])
+    select = {"include_dirty": bool(cfg.get("include_dirty", False)), "envs": cfg.get("envs")}
+    iv = load_sweep(Path(cfg["results"]), "iv", cfg["profile"], **select)
+    policy = load_sweep(Path(cfg["results"]), "policy", cfg["profile"], **select)
     p, mse_key = cfg["profile"], cfg["mse_key"]
     if mse_key not in MSE_KEYS:
         raise ValueError(f"mse_key must be one of {', '.join(MSE_KEYS)}, got {mse_key!r}.")
@@ -568,34 +716,20 @@ def run(cfg: dict) -> list[Path]:
         if path is not None:
             written.append(path)
             print(f"wrote {path}")
+    if cfg["tables"] or cfg.get("results_md"):
+        text = tables_markdown(iv, policy, profile=p, mse_key=mse_key, baselines=baselines,
+                               paired=cfg.get("paired", True))
     if cfg["tables"]:
-        parts = [f"# Sweep tables (profile {p})\n"]
-        if iv:
-            parts += ["## T1: identification accuracy, exact / valid (datasets)\n", iv_table(iv), ""]
-            long_horizon = iv_table(iv, weights="normalized")
-            if long_horizon:
-                parts += ["## T1: DML-IL's long-horizon regime (c_j = 1/sqrt(d)), exact / valid (datasets)\n",
-                          long_horizon, ""]
-            parts += ["Cell wall times:\n", wall_times(iv), ""]
-        for setting in POLICY_SETTINGS:
-            table = policy_table(policy, setting, mse_key=mse_key)
-            if not table:
-                continue
-            parts += [f"## T2: {setting}\n", table, ""]
-            if cfg.get("paired", True):
-                paired = [paired_table(policy, setting, metric=m, baselines=baselines)
-                          for m in (mse_key, "return", "gain_error")]
-                parts += [f"### T2: {setting}, paired by seed\n", *[t for t in paired if t], ""]
-            noise = evaluation_noise_table(policy, setting)
-            if noise:
-                parts += [f"### T2: {setting}, evaluation noise vs seed spread\n", noise, ""]
-        if policy:
-            parts += ["Cell wall times:\n", wall_times(policy), ""]
         tables = Path(cfg["tables"])
         tables.parent.mkdir(parents=True, exist_ok=True)
-        tables.write_text("\n".join(parts) + "\n")
+        tables.write_text(f"# Sweep tables (profile {p})\n\n" + text)
         written.append(tables)
         print(f"wrote {tables}")
+    if cfg.get("results_md"):
+        block = block_name(profile=p, envs=cfg.get("envs"), mse_key=mse_key)
+        splice_block(Path(cfg["results_md"]), block, text)
+        written.append(Path(cfg["results_md"]))
+        print(f"updated the block {block!r} of {cfg['results_md']}")
     if not written:
         print(f"no result rows under {cfg['results']}/{{iv,policy}}/{p}", file=sys.stderr)
     return written

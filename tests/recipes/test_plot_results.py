@@ -57,6 +57,8 @@ def parse_tables(markdown: str) -> dict[str, list[list[str]]]:
         if bold:
             heading = bold.group(1)
             tables[heading] = []
+        elif line.startswith("#"):  # a section without a bold heading (e.g. the DML-IL claims) ends the table
+            heading = None
         elif line.startswith("|") and heading is not None:
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             tables[heading].append(cells)
@@ -175,3 +177,26 @@ def test_paired_table_refuses_unknown_metrics_and_baselines():
         plot_results.paired_table(by_env, "confounded", metric="return", baselines=("bc", "gail"))
     with pytest.raises(ValueError, match="sequence of method names"):
         plot_results.paired_table(by_env, "confounded", metric="return", baselines="bc")
+
+
+def test_dml_il_claims_table_matches_the_rows():
+    rows = make_rows()
+    table = plot_results.dml_il_claims_table({ENV: rows}, mse_key="mse_confounded")
+    lines = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table.splitlines()[2:]]
+    by_metric = {line[3].strip("`"): line for line in lines}
+    assert set(by_metric) == {"mse_confounded", "J_normalized"}
+    for metric, higher in (("mse_confounded", False), ("J_normalized", True)):
+        line = by_metric[metric]
+        assert line[:3] == [ENV, "confounded", "20"]
+        means = {m: float(np.mean(list(ok_by_seed(rows, m, 20, metric).values()))) for m in METHODS}
+        assert float(line[4]) == sig3(means["dml_il"])
+        ranked = sorted(means, key=lambda m: -means[m] if higher else means[m])
+        assert line[5] == f"{plot_results.METHOD_LABELS[ranked[0]]} ({means[ranked[0]]:.3g})"
+        assert line[6] == f"{ranked.index('dml_il') + 1} of {len(METHODS)}"
+        dml, bc = ok_by_seed(rows, "dml_il", 20, metric), ok_by_seed(rows, "bc", 20, metric)
+        common = sorted(set(dml) & set(bc))
+        wins = sum((dml[s] > bc[s]) if higher else (dml[s] < bc[s]) for s in common)
+        assert line[7] == f"{wins}/{len(common)}"
+        assert line[8] == line[9] == "–"  # no ResiduIL or C2L* rows
+    assert plot_results.dml_il_claims_table({ENV: [r for r in rows if r["method"] != "dml_il"]},
+                                            mse_key="mse_confounded") == ""

@@ -190,8 +190,8 @@ def test_committed_rows_stay_readable():
         pytest.skip("no committed sweep rows in this checkout")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # load_sweep warns where an env mixes settings (it still loads them)
-        policy = plot_results.load_sweep(results, "policy", "quick")
-        iv = plot_results.load_sweep(results, "iv", "quick")
+        policy = plot_results.load_sweep(results, "policy", "quick", include_dirty=True)
+        iv = plot_results.load_sweep(results, "iv", "quick", include_dirty=True)
     assert set(policy) >= {"Linear", "LunarLanderContinuous"} and "Linear" in iv
     table = plot_results.policy_table(policy, "confounded", mse_key="mse_confounded")
     assert "**Linear, confounded: `mse_confounded`**" in table and "| BC |" in table and "| C2L* |" in table

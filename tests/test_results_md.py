@@ -1,0 +1,51 @@
+"""RESULTS.md's generated blocks are what ``recipes/plot_results.py`` makes of the committed rows.
+
+Each block ``<!-- BEGIN plot_results: profile=... envs=... mse_key=... -->`` ... ``END`` is rebuilt from
+``outputs/sweeps`` (rows from uncommitted code left out) and compared character for character, so a
+number in a generated table cannot drift from the rows it came from.
+"""
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+import pytest
+
+from recipes import plot_results
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS_MD = ROOT / "RESULTS.md"
+BLOCKS = re.findall(r"<!-- BEGIN plot_results: (.+?) -->", RESULTS_MD.read_text())
+
+
+def test_results_md_has_generated_blocks():
+    assert BLOCKS, "RESULTS.md holds no plot_results block"
+
+
+@pytest.mark.parametrize("name", BLOCKS)
+def test_generated_block_matches_the_committed_rows(name):
+    options = plot_results.block_options(name)
+    results = ROOT / "outputs" / "sweeps"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        iv = plot_results.load_sweep(results, "iv", options["profile"], envs=options["envs"])
+        policy = plot_results.load_sweep(results, "policy", options["profile"], envs=options["envs"])
+    assert iv or policy, f"no committed rows for {name}"
+    expected = plot_results.tables_markdown(iv, policy, profile=options["profile"], mse_key=options["mse_key"])
+    assert plot_results.read_block(RESULTS_MD, name) == expected.strip("\n") + "\n", (
+        f"RESULTS.md block {name!r} is stale: run python recipes/plot_results.py profile={options['profile']} "
+        f"results_md=RESULTS.md" + (f" envs=[{','.join(options['envs'])}]" if options["envs"] else ""))
+
+
+def test_splice_block_replaces_only_the_block(tmp_path):
+    name = plot_results.block_name(profile="quick", envs=["A"])
+    begin, end = plot_results.block_markers(name)
+    path = tmp_path / "R.md"
+    path.write_text(f"intro\n{begin}\nold\n{end}\noutro\n")
+    plot_results.splice_block(path, name, "new 1\nnew 2\n")
+    assert path.read_text() == f"intro\n{begin}\nnew 1\nnew 2\n{end}\noutro\n"
+    assert plot_results.read_block(path, name) == "new 1\nnew 2\n"
+    path.write_text("no markers\n")
+    with pytest.raises(ValueError, match="exactly one"):
+        plot_results.splice_block(path, name, "x")
