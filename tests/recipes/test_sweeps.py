@@ -185,7 +185,7 @@ def test_plots_and_tables_from_rows(tmp_path, compose_config):
 
 
 def test_committed_rows_stay_readable():
-    results = ROOT / "outputs" / "sweeps"
+    results = ROOT / "outputs" / "sweeps" / "archive"  # the earlier sessions' rows (older code, mostly +dirty)
     if not (results / "policy" / "quick").is_dir():
         pytest.skip("no committed sweep rows in this checkout")
     with warnings.catch_warnings():
