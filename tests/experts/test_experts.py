@@ -18,13 +18,14 @@ from c2l_rl.experts import (
     load_expert,
 )
 
-GYM_ENVS = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet", "HalfCheetah-v5")
+GYM_ENVS = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet", "HalfCheetah-v5", "Hopper-v5")
 #: Required gap between expert and random mean return over 2 episodes of <= 300 steps.
 #: A random policy gets about -200 (LunarLander, crashes), -400 (HalfCheetah) and +150 (Ant)
 #: in 300 steps; a competent expert is hundreds above.
 # Return margins over STEPS-step episodes (Ant: an alive bonus of ~0.5 per step goes to any policy that does not
 # fall, so random earns ~150 in 300 steps and the margin is smaller).
-MARGIN = {"LunarLanderContinuous": 100.0, "HalfCheetahBullet": 300.0, "AntBullet": 50.0, "HalfCheetah-v5": 1000.0}
+MARGIN = {"LunarLanderContinuous": 100.0, "HalfCheetahBullet": 300.0, "AntBullet": 50.0, "HalfCheetah-v5": 1000.0,
+          "Hopper-v5": 300.0}
 STEPS = 300
 
 
@@ -116,7 +117,8 @@ def test_shipped_record_matches_weights(name):
 
 
 #: The issue's targets for the deterministic expert's mean return over 20 evaluation episodes.
-TARGET = {"LunarLanderContinuous": 200.0, "HalfCheetahBullet": 2000.0, "AntBullet": 2000.0, "HalfCheetah-v5": 5000.0}
+TARGET = {"LunarLanderContinuous": 200.0, "HalfCheetahBullet": 2000.0, "AntBullet": 2000.0, "HalfCheetah-v5": 5000.0,
+          "Hopper-v5": 2500.0}
 
 
 @pytest.mark.parametrize("name", GYM_ENVS)
