@@ -591,7 +591,8 @@ def dml_il_claims_table(by_env: dict, *, mse_key: str) -> str:
             if not ns:
                 continue
             n = ns[-1]
-            for metric in (mse_key, return_key(env)):
+            extra = ("gain_error",) if any("gain_error" in r for r in rows) else ()
+            for metric in (mse_key, return_key(env), *extra):
                 higher = metric in HIGHER_IS_BETTER
                 values = {m: v for (m, size), v in ok_values(rows, metric).items() if size == n}
                 if "dml_il" not in values:
