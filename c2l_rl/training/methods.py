@@ -178,8 +178,10 @@ def method_lag(method: str, lag: int | None) -> int | None:
     if spec.lag == "one":
         return 1
     if lag is None:
-        source = "the true lag d - 1" if spec.lag == "true" else "the lag found by Stage I"
-        raise ValueError(f"{method} needs {source}, but got lag=None (for Stage I: it rejected every candidate lag).")
+        if spec.lag == "true":
+            raise ValueError(f"{method} is an oracle: it needs the true lag d - 1 of the confounder, but got lag=None.")
+        raise ValueError(f"{method} needs the lag found by Stage I, but got lag=None: Stage I rejected every "
+                         "candidate lag (or no lag was given).")
     return lag
 
 

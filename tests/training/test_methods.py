@@ -10,6 +10,7 @@ from c2l_rl.training.convergence import MomentViolation, split_trajectories
 from c2l_rl.training.methods import (
     DEFAULT_CONFIG,
     METHODS,
+    lag_source,
     linear_gain_error,
     method_lag,
     register_method,
@@ -113,6 +114,12 @@ def test_methods_registry_dispatch_and_lags():
     assert method_lag("doubil", 5) == 1 and method_lag("c2l", 3) == 3 and method_lag("bc", None) is None
     with pytest.raises(ValueError, match="Stage I rejected"):
         method_lag("c2l_star", None)
+    with pytest.raises(ValueError, match="oracle: it needs the true lag"):
+        method_lag("dml_il_true", None)
+    assert [lag_source(m) for m in ("bc", "doubil", "dml_il", "dml_il_true")] == ["none", "one", "stage1", "true"]
+    assert method_lag("dml_il_true", 2) == 2
+    with pytest.raises(ValueError, match="lag must be one of"):
+        register_method("toy_bad", lambda ctx: None, lag="sometimes")
     with pytest.raises(ValueError, match="Unknown method"):
         train_policy("gail", None, lag=1, env_name="Linear", cfg={}, seed=0)
     calls = []
