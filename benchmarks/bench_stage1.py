@@ -26,6 +26,7 @@ Modes (all seeded, one thread, resumable: every finished dataset appends one JSO
 Usage::
 
     nohup nice -n 5 python benchmarks/bench_stage1.py gym --rounds 40 > outputs/stage1_bench/gym.log 2>&1 &
+    python benchmarks/bench_stage1.py gym --kinds size --rounds 14   # 42 duration-1 datasets per env
     python benchmarks/bench_stage1.py report
     python benchmarks/bench_stage1.py linear --datasets 20
     python benchmarks/bench_stage1.py cost
@@ -131,12 +132,21 @@ def _stage1_row(data, *, n_list, seed, regression="auto", instrument="state_acti
     return out
 
 
-def _gym_jobs(rounds: int, envs, durations, distributions, size_per_round: int):
-    """Round-robin: each round adds ``size_per_round`` size datasets and one dataset per accuracy cell, per env."""
+def _gym_jobs(rounds: int, envs, durations, distributions, size_per_round: int, kinds=("size", "accuracy")):
+    """Round-robin: each round adds ``size_per_round`` size datasets and one dataset per accuracy cell, per env.
+
+    ``kinds`` keeps only some kinds of dataset; the seeds of the others do not move.
+
+    >>> [job[4] for job in _gym_jobs(2, ["AntBullet"], [2], ["normal"], 1, kinds=("size",))]
+    [100000, 100001]
+    """
     for r in range(rounds):
         for env in envs:
-            for j in range(size_per_round):
-                yield ("size", env, 1, "normal", SEED_BASE + size_per_round * r + j)
+            if "size" in kinds:
+                for j in range(size_per_round):
+                    yield ("size", env, 1, "normal", SEED_BASE + size_per_round * r + j)
+            if "accuracy" not in kinds:
+                continue
             for d, dist in itertools.product(durations, distributions):
                 yield ("accuracy", env, d, dist, SEED_BASE + 1000 * d + 100 * ACCURACY_DISTRIBUTIONS.index(dist) + r)
 
@@ -147,7 +157,7 @@ def run_gym(args):
     done = {(r["kind"], r["env"], r["d"], r["distribution"], r["seed"]) for r in _rows(path)}
     ns = sorted(int(n) for n in args.ns)
     for kind, env, d, dist, seed in _gym_jobs(args.rounds, args.envs, [int(x) for x in args.durations],
-                                              args.distributions, args.size_per_round):
+                                              args.distributions, args.size_per_round, args.kinds):
         if (kind, env, d, dist, seed) in done:
             continue
         data, collect_s = gym_dataset(env, d, dist, seed)
@@ -344,6 +354,8 @@ def main(argv=None):
     parser.add_argument("--ns", nargs="+", default=[10, 20, 30, 50])
     parser.add_argument("--datasets", type=int, default=20)
     parser.add_argument("--regressions", nargs="+", default=["auto"])
+    parser.add_argument("--kinds", nargs="+", default=["size", "accuracy"], choices=("size", "accuracy"),
+                        help="gym: which kinds of dataset to collect (size: duration 1; accuracy: d = 2..7)")
     args = parser.parse_args(argv)
     if args.mode == "gym":
         args.distributions = args.distributions or list(ACCURACY_DISTRIBUTIONS)
