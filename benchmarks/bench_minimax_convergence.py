@@ -35,6 +35,8 @@ Usage::
     nice -n 5 python benchmarks/bench_minimax_convergence.py --env HalfCheetahBullet \\
         --extend "b2=0.99 lr=0.001 linear" --variant linear_adversary      # and --variant state_action
     python benchmarks/bench_minimax_convergence.py --plot-only                          # table + figure from the rows
+    nice -n 5 python benchmarks/bench_minimax_convergence.py --env HalfCheetahBullet --diagnose
+        # why C2L* ends above its BC start: violation on the training and held-out trajectories
 
 Rows (one JSON line per schedule and env) go to ``benchmarks/results/minimax_convergence.jsonl``
 (a finished schedule is skipped on a rerun), the table to ``benchmarks/results/minimax_convergence.txt``,
@@ -51,6 +53,7 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl.objectives import BCLoss
 
 import c2l_rl
 from c2l_rl import load_demonstrations, save_demonstrations
@@ -66,6 +69,10 @@ from c2l_rl.training.networks import make_actor, make_discriminator
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = ROOT / "benchmarks" / "results" / "minimax_convergence.jsonl"
 TABLE = ROOT / "benchmarks" / "results" / "minimax_convergence.txt"
+DIAGNOSIS_ROWS = ROOT / "benchmarks" / "results" / "minimax_diagnosis.jsonl"
+DIAGNOSIS_TABLE = ROOT / "benchmarks" / "results" / "minimax_diagnosis.txt"
+#: The schedule the package uses (config/stage2.yaml), the one ``--diagnose`` takes apart.
+DEFAULT_SCHEDULE = "b2=0.99 lr=0.001 linear"
 FIGURE = ROOT / "docs" / "figures" / "minimax_convergence.png"
 LAG, N_TRAIN, N_HELDOUT = 2, 20, 10
 
@@ -108,7 +115,8 @@ VARIANTS = {
 
 
 def run(env_name: str, schedule: dict, train, heldout, bc_state, *, steps: int | None = None,
-        variant: str | None = None) -> dict:
+        variant: str | None = None, player: str = "c2l_star") -> dict:
+    """One schedule from the BC warm start; ``player="bc"`` continues BC instead (``--diagnose``)."""
     spec = ENVS[env_name]
     torch.manual_seed(0)
     obs_dim, action_dim = train["observation"].shape[-1], train["action"].shape[-1]
@@ -117,22 +125,29 @@ def run(env_name: str, schedule: dict, train, heldout, bc_state, *, steps: int |
     var = VARIANTS.get(variant, dict(hidden=None, instrument="state"))
     disc_hidden = spec["hidden"] if var["hidden"] is None else var["hidden"]
     disc = make_discriminator(obs_dim, action_dim, {"hidden_sizes": disc_hidden}, instrument=var["instrument"])
-    loss = MinimaxIVLoss(actor, disc, discriminator_penalty=spec["penalty"])
-    optimizer = OptimisticAdam([{"params": list(loss.actor_network_params.values(True, True))},
-                                {"params": list(loss.discriminator_network_params.values(True, True))}],
-                               lr=schedule["lr"], betas=tuple(schedule["betas"]), weight_decay=spec["weight_decay"])
+    if player == "bc":
+        loss = BCLoss(actor, loss_function="l2")
+        optimizer = torch.optim.Adam(actor.parameters(), lr=spec["bc"]["lr"], weight_decay=spec["weight_decay"])
+    else:
+        loss = MinimaxIVLoss(actor, disc, discriminator_penalty=spec["penalty"])
+        optimizer = OptimisticAdam([{"params": list(loss.actor_network_params.values(True, True))},
+                                    {"params": list(loss.discriminator_network_params.values(True, True))}],
+                                   lr=schedule["lr"], betas=tuple(schedule["betas"]),
+                                   weight_decay=spec["weight_decay"])
     extended = steps is not None or variant is not None
     if steps is None:
         steps = spec["budget"] if schedule["lr_schedule"] == "linear" else spec["max_steps_constant"]
     violation = MomentViolation(heldout, lag=LAG, seed=0)
+    train_violation = MomentViolation(train, lag=LAG, seed=0)  # in-sample for the policy: reported, not used
     held_steps = heldout[heldout["collector", "mask"]]
     expert = c2l_rl.load_expert(env_name)
-    extras = {"clean_mse": [], "gain_error": []}
+    extras = {"clean_mse": [], "gain_error": [], "train_violation": []}
 
     def criterion() -> float:
         with torch.no_grad():
             pred = actor(held_steps.select("observation").copy())["action"]
             extras["clean_mse"].append(float((pred - held_steps["expert_action"]).pow(2).mean()))
+        extras["train_violation"].append(train_violation(actor))
         if env_name == "Linear":
             extras["gain_error"].append(linear_gain_error(actor, expert.module.gain))
         return violation(actor)
@@ -147,10 +162,12 @@ def run(env_name: str, schedule: dict, train, heldout, bc_state, *, steps: int |
                      lr_schedule=schedule["lr_schedule"], monitor=monitor)
     name = schedule_name(schedule) + (f" to {steps:g}" if steps != spec["budget"] and extended else "")
     name += f" [{variant}]" if variant else ""
+    name = f"BC continued, Adam lr={spec['bc']['lr']:g} {schedule['lr_schedule']}" if player == "bc" else name
     return dict(env=env_name, schedule=name, **schedule, steps=steps, extension=extended, variant=variant,
                 eval_steps=monitor.steps, heldout_violation=monitor.values, clean_mse=extras["clean_mse"],
+                train_violation=extras["train_violation"], player=player,
                 gain_error=extras["gain_error"] or None, game_steps=log.history["step"],
-                game_value=log.history["game_value"], cpu_seconds=time.process_time() - cpu,
+                game_value=log.history.get("game_value", []), cpu_seconds=time.process_time() - cpu,
                 budget=steps if extended else spec["budget"], batch_size=BATCH)
 
 
@@ -256,6 +273,42 @@ def figure(rows: list[dict]) -> None:
     fig.savefig(FIGURE, dpi=110)
 
 
+def diagnosis_table(rows: list[dict]) -> str:
+    """Training-set against held-out violation along training, for C2L* and for BC continued alike."""
+    lines = []
+    for env_name in sorted({r["env"] for r in rows}):
+        env_rows = [r for r in rows if r["env"] == env_name]
+        lines += [f"\n{env_name}: violation E|E[a - pi(s)|z]|^2 (ridge adversary refitted, per action dim) on the "
+                  f"{N_TRAIN} training trajectories (in-sample for the policy) and the {N_HELDOUT} held-out ones; "
+                  f"expert (held-out) = {expert_violation(env_name):.4g}",
+                  f"  {'run':44s} {'step':>6s} {'train viol.':>12s} {'held-out viol.':>15s} {'clean MSE':>10s}"]
+        for row in env_rows:
+            for i, step in enumerate(row["eval_steps"]):
+                if step % 5000 == 0 or i == len(row["eval_steps"]) - 1:
+                    lines.append(f"  {row['schedule']:44s} {step:6d} {row['train_violation'][i]:12.4g} "
+                                 f"{row['heldout_violation'][i]:15.4g} {row['clean_mse'][i]:10.4g}")
+    return "\n".join(lines)
+
+
+def diagnose(env_name: str) -> None:
+    """C2L* with the package's schedule and BC continued for the same steps, both tracked on both splits."""
+    train, heldout = dataset(env_name)
+    bc_state = bc_warm_start(env_name, train)
+    schedule = next(s for s in SCHEDULES if schedule_name(s) == DEFAULT_SCHEDULE)
+    rows = [json.loads(line) for line in DIAGNOSIS_ROWS.read_text().splitlines()] if DIAGNOSIS_ROWS.exists() else []
+    done = {(r["env"], r["player"]) for r in rows}
+    for player in ("c2l_star", "bc"):
+        if (env_name, player) in done:
+            continue
+        row = run(env_name, schedule, train, heldout, bc_state, player=player)
+        rows.append(row)
+        with DIAGNOSIS_ROWS.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+    text = diagnosis_table(rows)
+    print(text)
+    DIAGNOSIS_TABLE.write_text(text.lstrip("\n") + "\n")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", choices=[*ENVS, "all"], default="all")
@@ -265,8 +318,14 @@ def main() -> int:
     parser.add_argument("--extend-steps", type=int, default=50000)
     parser.add_argument("--variant", choices=sorted(VARIANTS), help="with --extend: run that schedule with this "
                         "adversary variant over the budget (or --extend-steps if given)")
+    parser.add_argument("--diagnose", action="store_true", help="C2L* with the package's schedule and BC "
+                        "continued from the same warm start, violation on the training and held-out trajectories")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.diagnose:
+        for env_name in ENVS if args.env == "all" else [args.env]:
+            diagnose(env_name)
+        return 0
     if not args.plot_only:
         done = {(r["env"], r["schedule"]) for r in load_rows()}
         for env_name in ENVS if args.env == "all" else [args.env]:

@@ -12,7 +12,8 @@ TorchRL-native building blocks:
 * stats (Stage I): :func:`hsic_test`, :func:`find_valid_iv`;
 * objectives (Stage II): :class:`MinimaxIVLoss` (C2L*, ResiduIL), :class:`ResamplingIVLoss` (C2L, DoubIL);
 * optim: :class:`OptimisticAdam`;
-* experts and evaluation: :func:`load_expert`, :func:`evaluate_policy`;
+* experts and evaluation: :func:`load_expert`, :func:`evaluate_policy` (with
+  :func:`expert_reference` to share the expert's rollouts between policies);
 * tables: :func:`mean_std`, :func:`paired_difference`.
 
 Public names are imported lazily (PEP 562), so ``import c2l_rl`` stays cheap and a
@@ -96,6 +97,8 @@ _EXPORTS: dict[str, str] = {
     "shipped_experts": "c2l_rl.experts",
     "evaluate_policy": "c2l_rl.evaluation",
     "PolicyEvaluation": "c2l_rl.evaluation",
+    "expert_reference": "c2l_rl.evaluation",
+    "ExpertReference": "c2l_rl.evaluation",
     # tables
     "mean_std": "c2l_rl.aggregate",
     "paired_difference": "c2l_rl.aggregate",

@@ -37,7 +37,7 @@ from c2l_rl.envs.registry import env_info, make_env
 from c2l_rl.experts import expert_record, load_expert
 from c2l_rl.validation import check_int, check_seed
 
-__all__ = ["PolicyEvaluation", "evaluate_policy"]
+__all__ = ["ExpertReference", "PolicyEvaluation", "evaluate_policy", "expert_reference"]
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,109 @@ class PolicyEvaluation:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class ExpertReference:
+    """The expert's side of :func:`evaluate_policy`, made once by :func:`expert_reference`.
+
+    Its rollouts do not depend on the policy under evaluation, so every policy evaluated on the same
+    episodes can share them: a sweep that evaluates several methods on one cell rolls the expert out
+    once instead of once per method (two of the three rollouts of an evaluation).
+
+    Attributes:
+        env_name, episodes, seed, max_steps, confounding, env_kwargs: the evaluation setting it is for.
+        clean_runs, confounded_runs: the expert's seeded episodes (``confounded_runs`` is ``None``
+            without ``confounding``).
+        clean_targets, confounded_targets: the clean expert's actions on those runs' states.
+        J_expert, J_random, reference: the normalisation references (see :class:`PolicyEvaluation`).
+    """
+
+    env_name: str
+    episodes: int
+    seed: int
+    max_steps: int
+    confounding: dict | None
+    env_kwargs: dict
+    clean_runs: tuple
+    confounded_runs: tuple | None
+    clean_targets: tuple
+    confounded_targets: tuple | None
+    J_expert: float
+    J_random: float
+    reference: str
+
+    def check_matches(self, env_name: str, episodes: int, seed: int, max_steps: int, confounding, env_kwargs) -> None:
+        """Raises ``ValueError`` unless this reference was made for exactly this evaluation setting."""
+        given = dict(env_name=env_name, episodes=episodes, seed=seed, max_steps=max_steps,
+                     confounding=None if confounding is None else dict(confounding), env_kwargs=dict(env_kwargs))
+        own = {key: getattr(self, key) for key in given}
+        wrong = {key: (own[key], value) for key, value in given.items() if own[key] != value}
+        if wrong:
+            raise ValueError("The expert reference was made for another evaluation setting: "
+                             + ", ".join(f"{k} is {a!r} there, {b!r} here" for k, (a, b) in wrong.items()) + ".")
+
+
+def _check_setting(actor, role, env_name, episodes, seed, max_steps, env_kwargs):
+    episodes = check_int("episodes", episodes, minimum=1)
+    seed = check_seed(seed, allow_none=False)
+    if max_steps is not None:
+        max_steps = check_int("max_steps", max_steps, minimum=1)
+    if not callable(actor):
+        raise ValueError(f"{role} must be a TensorDict actor (callable), got {type(actor).__name__}.")
+    info = env_info(env_name)
+    return episodes, seed, max_steps or info.max_steps, dict(env_kwargs or {})
+
+
+def expert_reference(
+    env_name: str,
+    *,
+    expert: Callable[[TensorDictBase], TensorDictBase] | None,
+    episodes: int,
+    seed: int,
+    confounding: Mapping[str, Any] | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    max_steps: int | None = None,
+) -> ExpertReference:
+    """The expert's rollouts and return references of an evaluation, to share between policies.
+
+    The arguments are those of :func:`evaluate_policy`; pass the result as its ``reference=``.
+
+    Examples:
+        >>> from c2l_rl import evaluate_policy, expert_reference, load_expert
+        >>> expert = load_expert("Linear")
+        >>> ref = expert_reference("Linear", expert=expert, episodes=2, seed=0, max_steps=20)
+        >>> evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=20,
+        ...                 reference=ref).J_normalized
+        1.0
+    """
+    if expert is None:
+        kwargs = dict(env_kwargs or {})
+        expert = load_expert(env_name, **(kwargs if env_name == "Linear" else {}))
+    episodes, seed, max_steps, env_kwargs = _check_setting(expert, "expert", env_name, episodes, seed, max_steps, env_kwargs)
+    clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
+    try:
+        clean_runs = _episodes(clean_env, expert, episodes, seed, max_steps)
+        J_expert, J_random, reference = _references(env_name, env_kwargs, max_steps, clean_env, clean_runs,
+                                                    episodes, seed)
+    finally:
+        clean_env.close()
+    confounded_runs = confounded_targets = None
+    if confounding is not None:
+        conf_env = make_confounded_env(env_name, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs,
+                                       **dict(confounding))
+        try:
+            confounded_runs = _episodes(conf_env, expert, episodes, seed, max_steps, confounding=conf_env.transform)
+        finally:
+            conf_env.close()
+        confounded_targets = tuple(_act(expert, run["observation"]) for run in confounded_runs)
+    return ExpertReference(
+        env_name=env_name, episodes=episodes, seed=seed, max_steps=max_steps,
+        confounding=None if confounding is None else dict(confounding), env_kwargs=env_kwargs,
+        clean_runs=_slim(clean_runs), confounded_runs=None if confounded_runs is None else _slim(confounded_runs),
+        clean_targets=tuple(_act(expert, run["observation"]) for run in clean_runs),
+        confounded_targets=confounded_targets, J_expert=J_expert, J_random=J_random, reference=reference,
+    )
+
+
 def evaluate_policy(
     policy: Callable[[TensorDictBase], TensorDictBase],
     env_name: str,
@@ -101,6 +204,7 @@ def evaluate_policy(
     confounding: Mapping[str, Any] | None = None,
     env_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
+    reference: ExpertReference | None = None,
 ) -> PolicyEvaluation:
     """Action error against the clean expert and normalised return of a policy.
 
@@ -116,13 +220,15 @@ def evaluate_policy(
             ``distribution``, ``scale``, ...) of the confounded expert rollouts; ``None`` skips them.
         env_kwargs: passed to :func:`c2l_rl.make_env` (e.g. ``state_dim`` for ``Linear``).
         max_steps: episode length limit (default: the env's own).
+        reference: the expert's rollouts from :func:`expert_reference` with the same arguments,
+            shared between policies (the numbers are the same as without it); ``None`` makes them.
 
     Returns:
         a :class:`PolicyEvaluation`.
 
     Raises:
-        ValueError: for ``episodes < 1``, a negative seed, an unknown env, or a policy that
-            does not write an action of the expert's shape.
+        ValueError: for ``episodes < 1``, a negative seed, an unknown env, a policy that does not
+            write an action of the expert's shape, or a ``reference`` made for another setting.
 
     Examples:
         >>> from c2l_rl import evaluate_policy, load_expert
@@ -132,38 +238,28 @@ def evaluate_policy(
         >>> result.mse_clean, result.mse_confounded, result.J_normalized
         (0.0, 0.0, 1.0)
     """
-    episodes = check_int("episodes", episodes, minimum=1)
-    seed = check_seed(seed, allow_none=False)
-    if max_steps is not None:
-        max_steps = check_int("max_steps", max_steps, minimum=1)
-    if not callable(policy):
-        raise ValueError(f"policy must be a TensorDict actor (callable), got {type(policy).__name__}.")
-    info = env_info(env_name)
-    max_steps = max_steps or info.max_steps
-    env_kwargs = dict(env_kwargs or {})
-    if expert is None:
-        expert = load_expert(env_name, **(env_kwargs if env_name == "Linear" else {}))
-
+    episodes, seed, max_steps, env_kwargs = _check_setting(policy, "policy", env_name, episodes, seed, max_steps, env_kwargs)
+    if reference is None:
+        reference = expert_reference(env_name, expert=expert, episodes=episodes, seed=seed, confounding=confounding,
+                                     env_kwargs=env_kwargs, max_steps=max_steps)
+    elif not isinstance(reference, ExpertReference):
+        raise ValueError(f"reference must be an ExpertReference (c2l_rl.expert_reference), got "
+                         f"{type(reference).__name__}.")
+    else:
+        reference.check_matches(env_name, episodes, seed, max_steps, confounding, env_kwargs)
+    # also checks the policy's output
+    mse_clean, traj_clean = _action_errors(policy, reference.clean_targets, reference.clean_runs)
     clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
     try:
-        expert_runs = _episodes(clean_env, expert, episodes, seed, max_steps)
-        mse_clean, traj_clean = _action_errors(policy, expert, expert_runs)  # also checks the policy's output
         policy_runs = _episodes(clean_env, policy, episodes, seed, max_steps)
-        J_expert, J_random, reference = _references(env_name, env_kwargs, max_steps, clean_env, expert_runs,
-                                                    episodes, seed)
     finally:
         clean_env.close()
     mse_conf = traj_conf = None
-    if confounding is not None:
-        conf_env = make_confounded_env(env_name, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs,
-                                       **dict(confounding))
-        try:
-            conf_runs = _episodes(conf_env, expert, episodes, seed, max_steps, confounding=conf_env.transform)
-        finally:
-            conf_env.close()
-        mse_conf, traj_conf = _action_errors(policy, expert, conf_runs)
+    if reference.confounded_runs is not None:
+        mse_conf, traj_conf = _action_errors(policy, reference.confounded_targets, reference.confounded_runs)
 
     J, J_std = mean_std([float(run["next", "reward"].sum()) for run in policy_runs], ddof=0)
+    J_expert, J_random = reference.J_expert, reference.J_random
     span = J_expert - J_random
     J_normalized = (J - J_random) / span if span != 0 else math.nan
     return PolicyEvaluation(
@@ -171,7 +267,7 @@ def evaluate_policy(
         mse_clean=mse_clean, mse_confounded=mse_conf,
         trajectory_error_clean=traj_clean, trajectory_error_confounded=traj_conf,
         J=J, J_std=J_std, J_expert=J_expert, J_random=J_random, J_normalized=J_normalized,
-        reference=reference,
+        reference=reference.reference,
     )
 
 
@@ -188,6 +284,15 @@ def _episodes(env: EnvBase, policy: Callable | None, episodes: int, seed: int, m
             with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
                 runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False))
     return runs
+
+
+#: The entries of a run that the action errors read (a history policy needs the episode structure).
+_RUN_KEYS = ("observation", "step_count", ("next", "done"), ("next", "reward"))
+
+
+def _slim(runs) -> tuple:
+    """The runs with only :data:`_RUN_KEYS` (simulator states and the rest are dropped), so a kept reference is small."""
+    return tuple(run.select(*_RUN_KEYS, strict=False) for run in runs)
 
 
 def _act(actor, observation: torch.Tensor) -> torch.Tensor:
@@ -207,11 +312,11 @@ def _act_on_run(actor, run: TensorDictBase) -> torch.Tensor:
         return actor(td).get("action")
 
 
-def _action_errors(policy, expert, runs) -> tuple[float, float]:
+def _action_errors(policy, targets, runs) -> tuple[float, float]:
+    """Step-mean squared error and trajectory Frobenius error of ``policy`` against the expert's ``targets``."""
     sq_sum, steps, frobenius = 0.0, 0, []
-    for run in runs:
+    for run, target in zip(runs, targets):
         obs = run["observation"]
-        target = _act(expert, obs)
         pred = _act_on_run(policy, run)
         if pred is None or pred.shape != target.shape:
             raise ValueError(

@@ -28,6 +28,7 @@ unless ``allow_dirty=true``); ``python recipes/plot_results.py`` draws the figur
 """
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -38,7 +39,7 @@ from pathlib import Path
 import hydra
 import torch
 
-from c2l_rl import evaluate_policy, load_expert
+from c2l_rl import evaluate_policy, expert_reference, load_expert
 from c2l_rl.training.methods import METHODS, lag_source, linear_gain_error, method_lag, train_policy
 from c2l_rl.training.networks import make_actor
 
@@ -105,6 +106,20 @@ def bc_policy(cfg: dict, data, dataset_path: Path, seed: int):
     return sweep_cells.cached(path, compute, save=lambda a, p: torch.save(a.state_dict(), p), load=load)
 
 
+@functools.lru_cache(maxsize=32)
+def shared_expert_reference(env: str, env_kwargs_json: str, episodes: int, seed: int, max_steps: int,
+                            confounding_json: str):
+    """The expert's evaluation rollouts of a cell, made once per process for all the methods that share them.
+
+    Every method of one (env, setting, N, seed) is evaluated on the same seeded episodes
+    (``sweep_cells.evaluation_seed``), and the expert's side of ``evaluate_policy`` does not depend on
+    the policy, so a sweep that runs the methods in one process rolls the expert out once.
+    """
+    env_kwargs, confounding = json.loads(env_kwargs_json), json.loads(confounding_json)
+    return expert_reference(env, expert=load_expert(env, **env_kwargs), episodes=episodes, seed=seed,
+                            confounding=confounding, env_kwargs=env_kwargs, max_steps=max_steps)
+
+
 def _finite_parameters(module: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in module.parameters())
 
@@ -156,10 +171,14 @@ def learn_and_evaluate(cfg: dict) -> dict:
                                             int(cfg["num_trajectories"]), seed)
     row["eval_seed"] = eval_seed
     start = time.perf_counter()
+    reference = shared_expert_reference(cfg["env"], json.dumps(dict(cfg["env_kwargs"]), sort_keys=True),
+                                        int(cfg["eval_episodes"]), eval_seed, int(cfg["max_steps"]),
+                                        json.dumps(dict(spec.confounding) if spec.confounding else None,
+                                                   sort_keys=True))
     try:
         result = evaluate_policy(actor, cfg["env"], expert=expert, episodes=int(cfg["eval_episodes"]),
-                                 seed=eval_seed, confounding=spec.confounding,
-                                 env_kwargs=cfg["env_kwargs"], max_steps=int(cfg["max_steps"]))
+                                 seed=eval_seed, confounding=spec.confounding, env_kwargs=cfg["env_kwargs"],
+                                 max_steps=int(cfg["max_steps"]), reference=reference)
     except ValueError as err:  # e.g. the Linear env refusing a non-finite action of a blown-up policy
         if "non-finite" not in str(err):
             raise

@@ -106,3 +106,27 @@ def test_input_validation():
     wrong = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
     with pytest.raises(ValueError, match="expert's"):
         evaluate_policy(wrong, "Linear", expert=expert, episodes=1, seed=0, max_steps=5)
+
+
+def test_a_shared_expert_reference_gives_the_same_numbers_on_a_gym_env():
+    expert = load_expert("LunarLanderContinuous")
+    setting = dict(episodes=2, seed=3, max_steps=40, confounding=CONFOUNDING)
+    ref = c2l_rl.evaluation.expert_reference("LunarLanderContinuous", expert=expert, **setting)
+    policies = [expert, TensorDictModule(lambda obs: 0.5 * torch.tanh(obs[..., :2]), ["observation"], ["action"])]
+    for policy in policies:
+        fresh = evaluate_policy(policy, "LunarLanderContinuous", expert=expert, **setting)
+        shared = evaluate_policy(policy, "LunarLanderContinuous", expert=expert, reference=ref, **setting)
+        assert shared.as_dict() == fresh.as_dict()
+    assert shared.mse_clean > 0 and shared.mse_confounded > 0
+
+
+def test_a_reference_for_another_setting_is_refused():
+    expert = load_expert("Linear")
+    ref = c2l_rl.evaluation.expert_reference("Linear", expert=expert, episodes=2, seed=0, max_steps=20)
+    with pytest.raises(ValueError, match="seed is 0 there, 1 here"):
+        evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=1, max_steps=20, reference=ref)
+    with pytest.raises(ValueError, match="confounding"):
+        evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=20, reference=ref,
+                        confounding=CONFOUNDING)
+    with pytest.raises(ValueError, match="ExpertReference"):
+        evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=20, reference={})
