@@ -342,6 +342,37 @@ def iv_table(by_env: dict, *, weights: str = "ones") -> str:
     return "\n".join(lines)
 
 
+def iv_comparison_table(by_env: dict, other_by_env: dict, *, label: str, other_label: str) -> str:
+    """Markdown: exact / valid accuracy of two T1 sweeps side by side, per (env, d, distribution, N).
+
+    Made for Stage I's default against another option on the same datasets (e.g. the paper's
+    single-state instrument, ``instrument=state tag=_state``); only cells both sweeps hold are shown.
+
+    Examples:
+        >>> row = lambda exact, rep: dict(env="A", duration=3, distribution="normal", num_trajectories=50,
+        ...                               exact=exact, valid=True, rep=rep)
+        >>> print(iv_comparison_table({"A": [row(True, 0), row(True, 1)]}, {"A": [row(False, 0), row(True, 1)]},
+        ...                           label="default", other_label="state"))
+        | env | d | distribution | N | default exact | default valid | state exact | state valid |
+        |---|---|---|---|---|---|---|---|
+        | A | 3 | normal | 50 | 100% (2) | 100% (2) | 50% (2) | 100% (2) |
+    """
+    lines = [f"| env | d | distribution | N | {label} exact | {label} valid | {other_label} exact | {other_label} valid |",
+             "|" + "---|" * 8]
+    for env in ordered_envs(set(by_env) & set(other_by_env)):
+        mine, theirs = iv_cells(by_env[env]), iv_cells(other_by_env[env])
+        keys = sorted(set(mine) & set(theirs), key=lambda k: (
+            k[0], DISTRIBUTION_ORDER.index(k[1]) if k[1] in DISTRIBUTION_ORDER else 99, k[2]))
+        for key in keys:
+            cells = []
+            for group in (mine[key], theirs[key]):
+                for flag in ("exact", "valid"):
+                    p, _, n = rate([r[flag] for r in group])
+                    cells.append(f"{p:.0%} ({n})")
+            lines.append(f"| {env} | {key[0]} | {key[1]} | {key[2]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def policy_table(by_env: dict, setting: str, *, mse_key: str) -> str:
     """Markdown: mean ± std of MSE and return per (env, method, N); Linear adds the gain error."""
     lines = []
@@ -639,28 +670,51 @@ def tables_markdown(iv: dict, policy: dict, *, profile: str, mse_key: str, basel
     return "\n".join(parts) + "\n"
 
 
-def block_name(*, profile: str, envs=None, mse_key: str = "mse_confounded") -> str:
+def block_name(*, profile: str, envs=None, mse_key: str = "mse_confounded", compare: str | None = None) -> str:
     """The name of a generated block: the options that regenerate it (:func:`block_options` reads them).
 
     Examples:
         >>> block_name(profile="quick", envs=["HalfCheetah-v5"])
         'profile=quick envs=HalfCheetah-v5 mse_key=mse_confounded'
         >>> block_options(block_name(profile="full"))
-        {'profile': 'full', 'envs': None, 'mse_key': 'mse_confounded'}
+        {'profile': 'full', 'envs': None, 'mse_key': 'mse_confounded', 'compare': None}
+        >>> block_name(profile="quick", compare="quick_state")
+        'profile=quick mse_key=mse_confounded compare=quick_state'
     """
     parts = [f"profile={profile}"] + ([f"envs={','.join(envs)}"] if envs else []) + [f"mse_key={mse_key}"]
-    return " ".join(parts)
+    return " ".join(parts + ([f"compare={compare}"] if compare else []))
 
 
 def block_options(name: str) -> dict:
-    """``{"profile", "envs", "mse_key"}`` from a :func:`block_name`."""
+    """``{"profile", "envs", "mse_key", "compare"}`` from a :func:`block_name`."""
     options = dict(part.split("=", 1) for part in name.split())
-    unknown = set(options) - {"profile", "envs", "mse_key"}
+    unknown = set(options) - {"profile", "envs", "mse_key", "compare"}
     if "profile" not in options or unknown:
         raise ValueError(f"not a plot_results block name: {name!r}")
     envs = options.get("envs")
     return {"profile": options["profile"], "envs": envs.split(",") if envs else None,
-            "mse_key": options.get("mse_key", "mse_confounded")}
+            "mse_key": options.get("mse_key", "mse_confounded"), "compare": options.get("compare")}
+
+
+def block_markdown(results: Path, options: dict, *, include_dirty: bool = False) -> str:
+    """The content of the generated block with :func:`block_options` ``options``, from the rows under ``results``.
+
+    Without ``compare``: every table of the profile (:func:`tables_markdown`). With ``compare`` (another
+    T1 results folder, e.g. ``quick_state``): Stage I's default and that sweep side by side
+    (:func:`iv_comparison_table`).
+    """
+    select = {"include_dirty": include_dirty, "envs": options["envs"]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        iv = load_sweep(Path(results), "iv", options["profile"], **select)
+        if options.get("compare"):
+            other = load_sweep(Path(results), "iv", options["compare"], **select)
+            table = iv_comparison_table(iv, other, label=options["profile"], other_label=options["compare"])
+            return f"## T1: {options['profile']} against {options['compare']}, exact / valid (datasets)\n\n{table}\n"
+        policy = load_sweep(Path(results), "policy", options["profile"], **select)
+    if not iv and not policy:
+        return ""
+    return tables_markdown(iv, policy, profile=options["profile"], mse_key=options["mse_key"])
 
 
 def block_markers(name: str) -> tuple[str, str]:
@@ -727,7 +781,9 @@ def run(cfg: dict) -> list[Path]:
         written.append(tables)
         print(f"wrote {tables}")
     if cfg.get("results_md"):
-        block = block_name(profile=p, envs=cfg.get("envs"), mse_key=mse_key)
+        block = block_name(profile=p, envs=cfg.get("envs"), mse_key=mse_key, compare=cfg.get("compare"))
+        if cfg.get("compare"):
+            text = block_markdown(Path(cfg["results"]), block_options(block), include_dirty=select["include_dirty"])
         splice_block(Path(cfg["results_md"]), block, text)
         written.append(Path(cfg["results_md"]))
         print(f"updated the block {block!r} of {cfg['results_md']}")

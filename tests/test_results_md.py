@@ -7,7 +7,6 @@ number in a generated table cannot drift from the rows it came from.
 from __future__ import annotations
 
 import re
-import warnings
 from pathlib import Path
 
 import pytest
@@ -26,16 +25,12 @@ def test_results_md_has_generated_blocks():
 @pytest.mark.parametrize("name", BLOCKS)
 def test_generated_block_matches_the_committed_rows(name):
     options = plot_results.block_options(name)
-    results = ROOT / "outputs" / "sweeps"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        iv = plot_results.load_sweep(results, "iv", options["profile"], envs=options["envs"])
-        policy = plot_results.load_sweep(results, "policy", options["profile"], envs=options["envs"])
-    assert iv or policy, f"no committed rows for {name}"
-    expected = plot_results.tables_markdown(iv, policy, profile=options["profile"], mse_key=options["mse_key"])
+    expected = plot_results.block_markdown(ROOT / "outputs" / "sweeps", options)
+    assert expected.strip(), f"no committed rows for {name}"
     assert plot_results.read_block(RESULTS_MD, name) == expected.strip("\n") + "\n", (
         f"RESULTS.md block {name!r} is stale: run python recipes/plot_results.py profile={options['profile']} "
-        f"results_md=RESULTS.md" + (f" envs=[{','.join(options['envs'])}]" if options["envs"] else ""))
+        f"results_md=RESULTS.md" + (f" envs=[{','.join(options['envs'])}]" if options["envs"] else "")
+        + (f" compare={options['compare']}" if options["compare"] else ""))
 
 
 def test_splice_block_replaces_only_the_block(tmp_path):
