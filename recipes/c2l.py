@@ -92,9 +92,11 @@ def run(cfg: dict) -> dict:
           f"seed {cfg['eval_seed']})")
     print(utils.format_table(rows))
     seconds = time.perf_counter() - start
-    record = {"command": utils.command_line(), "lag": lag, "rows": rows, "wall_s": seconds, "config": cfg}
+    peak_mb = utils.peak_memory_mb()
+    record = {"command": utils.command_line(), "code": utils.code_version(), "lag": lag, "rows": rows,
+              "wall_s": seconds, "peak_memory_mb": peak_mb, "config": cfg}
     write_json_atomic(log_dir / "results.json", utils.json_safe(record))
-    print(f"\ntotal wall time {seconds:.1f} s; logs and results.json in {log_dir}")
+    print(f"\ntotal wall time {seconds:.1f} s, peak memory {peak_mb:.0f} MiB; logs and results.json in {log_dir}")
     return {"lag": lag, "rows": rows, "log_dir": log_dir}
 
 

@@ -30,13 +30,11 @@ from __future__ import annotations
 
 import contextlib
 import datetime
-import functools
 import hashlib
 import json
 import logging
 import os
 import shutil
-import subprocess
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
@@ -47,7 +45,6 @@ from filelock import FileLock
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
-import c2l_rl
 from c2l_rl import load_demonstrations, save_demonstrations
 from c2l_rl._io import write_json_atomic
 from c2l_rl.experts import WEIGHTS_DIR
@@ -63,8 +60,6 @@ SWEEP_CONFIG_DIR = utils.CONFIG_DIR / "sweep"
 
 #: Config keys that only change how a sweep runs, never its numbers (excluded from settings hashes).
 EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "profile_name", "tag", "allow_dirty")
-#: Paths whose uncommitted changes make the code ``+dirty`` (the sweeps' own rows are not code).
-CODE_PATHS = ("c2l_rl", "recipes", "pyproject.toml")
 
 
 # ----------------------------------------------------------------------------- Hydra config groups
@@ -152,24 +147,8 @@ def expert_fingerprint(env: str, env_kwargs: Mapping | None = None) -> str:
     return "sha-" + hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
 
 
-@functools.cache
-def code_version() -> str:
-    """``c2l_rl <version> @ <git describe>``, with ``+dirty`` when the code has uncommitted changes.
-
-    Only :data:`CODE_PATHS` count (tracked changes and untracked files there): the rows a sweep writes
-    into the checkout do not make the code dirty. Without git (or outside a checkout) the version alone.
-    Computed once per process.
-    """
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=utils.REPO_DIR, capture_output=True, text=True,
-                              timeout=30, check=True).stdout.strip()
-
-    try:
-        describe = git("describe", "--always", "--tags")
-        dirty = git("status", "--porcelain", "--", *CODE_PATHS)
-    except (OSError, subprocess.SubprocessError):
-        return f"c2l_rl {c2l_rl.__version__}"
-    return f"c2l_rl {c2l_rl.__version__} @ {describe}{'+dirty' if dirty else ''}"
+#: ``c2l_rl <version> @ <git describe>[+dirty]`` (shared with the main job's ``results.json``).
+code_version = utils.code_version
 
 
 def is_dirty(row: Mapping) -> bool:

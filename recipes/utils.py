@@ -17,11 +17,14 @@ Examples:
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import json
 import logging
 import math
+import resource
+import subprocess
 import sys
 import warnings
 from collections.abc import Callable, Mapping
@@ -35,6 +38,7 @@ from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, RewardSum, Ste
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 
+import c2l_rl
 from c2l_rl import collect_demonstrations, find_valid_iv, load_expert, make_env
 from c2l_rl._io import torch_save_atomic, write_json_atomic
 from c2l_rl.envs.gym import ensure_registered
@@ -47,6 +51,37 @@ CONFIG_DIR = RECIPES_DIR / "config"
 
 
 # ----------------------------------------------------------------------------- config
+#: Paths whose uncommitted changes make the code ``+dirty`` (rows that recipes write are not code).
+CODE_PATHS = ("c2l_rl", "recipes", "pyproject.toml")
+
+
+@functools.cache
+def code_version() -> str:
+    """``c2l_rl <version> @ <git describe>``, with ``+dirty`` when the code has uncommitted changes.
+
+    Only :data:`CODE_PATHS` count (tracked changes and untracked files there): the rows a sweep writes
+    into the checkout do not make the code dirty. Without git (or outside a checkout) the version alone.
+    Computed once per process.
+    """
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO_DIR, capture_output=True, text=True,
+                              timeout=30, check=True).stdout.strip()
+
+    try:
+        describe = git("describe", "--always", "--tags")
+        dirty = git("status", "--porcelain", "--", *CODE_PATHS)
+    except (OSError, subprocess.SubprocessError):
+        return f"c2l_rl {c2l_rl.__version__}"
+    return f"c2l_rl {c2l_rl.__version__} @ {describe}{'+dirty' if dirty else ''}"
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory of this process and its finished children, in MiB (Linux ``ru_maxrss`` is KiB)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024
+
+
 def to_dict(cfg: DictConfig | Mapping) -> dict:
     """The composed Hydra config as a resolved plain ``dict`` (a plain mapping is deep-copied)."""
     if isinstance(cfg, DictConfig):

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from recipes import plot_results, sweep_cells, sweep_iv, sweep_policy
+from recipes import plot_results, sweep_cells, sweep_iv, sweep_policy, utils
 
 ROOT = Path(__file__).resolve().parents[2]
 CLEAN = "c2l_rl 0.1.0 @ 1234567"  # a code version without uncommitted changes
@@ -111,7 +111,7 @@ def test_finished_rows_are_skipped_but_stale_and_dirty_rows_recomputed(tmp_path,
 def test_code_version_names_the_commit_and_flags_uncommitted_code():
     version = sweep_cells.code_version()
     assert version.startswith("c2l_rl ")
-    status = subprocess.run(["git", "status", "--porcelain", "--", *sweep_cells.CODE_PATHS], cwd=ROOT,
+    status = subprocess.run(["git", "status", "--porcelain", "--", *utils.CODE_PATHS], cwd=ROOT,
                             capture_output=True, text=True)
     if status.returncode != 0:
         pytest.skip("not a git checkout")
