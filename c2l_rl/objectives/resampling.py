@@ -28,26 +28,38 @@ from c2l_rl.objectives._common import (
     valid_mask,
 )
 
-__all__ = ["ResamplingIVLoss"]
+__all__ = ["ESTIMATORS", "ResamplingIVLoss"]
+
+#: The estimators of :class:`ResamplingIVLoss`.
+ESTIMATORS = ("mse", "double_sample", "sample_mean")
 
 
 class ResamplingIVLoss(LossModule):
     r"""Fits ``pi`` to demonstrated actions on resampled states ``s~_t ~ P(s_t | s_{t-k})``.
 
-    Two estimators:
+    Three estimators (``estimator=``):
 
-    * ``double_sample=False`` (C2L as written in the paper): the mean squared error
+    * ``"mse"`` (C2L as written in the paper; ``double_sample=False``): the mean squared error
       ``E|a_t - pi(s~_t)|^2`` over every resampled state. Its minimiser is
       ``E[a_t | s~_t]``, not the expert: the rollout noise in ``s~_t`` acts as
       errors-in-variables and shrinks the fit (for a linear policy, an attenuated gain), the
       more so the noisier the ``k``-step rollouts.
-    * ``double_sample=True`` (DoubIL's estimator): the ``S`` samples of each step are split into
+    * ``"double_sample"`` (DoubIL's estimator; ``double_sample=True``): the ``S`` samples of each step are split into
       two independent halves with mean residuals ``r_1, r_2`` (``r = pi(s~_t) - a_t``), and
       the loss is ``E[r_1 . r_2]``, an unbiased estimate of
       ``E|E[pi(s~_t) | s_{t-k}] - a_t|^2``: the conditional-moment IV objective, whose
       minimiser satisfies ``E[a_t - pi(s~_t) | s_{t-k}] = 0``. Needs ``S >= 2`` *independent*
       draws (identical draws turn it into a regression on a point prediction, which is biased
       for a nonlinear policy). A batch value can be negative; gradients flow through both halves.
+      On a *fixed* set of draws it is **unbounded below**: ``r_1 . r_2 = |r_bar|^2 - |r_1 - r_2|^2 / 4``
+      rewards a policy that tells the two draws of a step apart and sends its predictions on them
+      in opposite directions, which a network can do for any finite set of draws. For a linear
+      policy on the Linear env the spread between pairs outweighs the spread within them and
+      the minimum exists; an MLP on a gym env can run off (a training loss that falls below 0, the
+      population objective's minimum, is the sign).
+    * ``"sample_mean"``: the squared mean residual over the ``S`` draws, ``E|r_bar|^2``. It is
+      bounded below by 0, and its bias against the IV objective is ``E[tr Var(pi(s~_t) | s_{t-k})] / S``:
+      the ``"mse"`` estimator's bias divided by ``S``.
 
     The IV restriction holds for ``s~_t`` only if their law given ``s_{t-k}`` is the
     demonstrations' ``P(s_t | s_{t-k})``; :func:`c2l_rl.resample_from_iv`'s default action
@@ -66,7 +78,9 @@ class ResamplingIVLoss(LossModule):
             ``nn.Module``.
 
     Keyword Args:
-        double_sample: use the double-sample estimator (see above). Defaults to ``False``.
+        estimator: ``"mse"``, ``"double_sample"`` or ``"sample_mean"`` (see above). Defaults to
+            ``"mse"``, or to ``"double_sample"`` when ``double_sample=True``.
+        double_sample: the older spelling of ``estimator="double_sample"`` (``True``) or ``"mse"``.
         reduction: ``"mean"`` (default: over valid steps, samples and action dimensions),
             ``"sum"`` (over valid steps and action dimensions, samples averaged) or ``"none"``
             (``[*batch, da]``, zero on invalid steps).
@@ -74,8 +88,7 @@ class ResamplingIVLoss(LossModule):
     Input entries (rename with :meth:`set_keys`): ``action`` (``[*B, da]``),
     ``resampled_observation`` (``[*B, S, ds]``), ``iv_mask`` (``[*B]``, required), ``mask``
     (``("collector", "mask")``, optional), and the actor's other inputs.
-    Outputs ``loss_actor`` and the detached ``resampled_mse`` (the ``double_sample=False``
-    loss, for monitoring).
+    Outputs ``loss_actor`` and the detached ``resampled_mse`` (the ``"mse"`` loss, for monitoring).
 
     Examples:
         >>> import torch
@@ -119,11 +132,19 @@ class ResamplingIVLoss(LossModule):
     actor_network_params: TensorDictParams
     target_actor_network_params: TensorDictParams
 
-    def __init__(self, actor: nn.Module, *, double_sample: bool = False, reduction: str = "mean"):
+    def __init__(self, actor: nn.Module, *, estimator: str | None = None, double_sample: bool | None = None,
+                 reduction: str = "mean"):
         super().__init__()
+        if estimator is None:
+            estimator = "double_sample" if double_sample else "mse"
+        elif estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}.")
+        elif double_sample is not None and bool(double_sample) != (estimator == "double_sample"):
+            raise ValueError(f"double_sample={double_sample!r} contradicts estimator={estimator!r}; give one of them.")
         actor, self._actor = Network.wrap(actor, "actor", "observation", "action", "action")
         self.convert_to_functional(actor, "actor_network")
-        self.double_sample = bool(double_sample)
+        self.estimator = estimator
+        self.double_sample = estimator == "double_sample"
         self.reduction = check_reduction(reduction)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -169,10 +190,10 @@ class ResamplingIVLoss(LossModule):
                 f"got {tuple(resampled.shape)}."
             )
         num_samples = resampled.shape[-2]
-        if self.double_sample and num_samples < 2:
+        if self.estimator != "mse" and num_samples < 2:
             raise ValueError(
-                f"The double-sample estimator needs at least 2 resampled states per step, got S={num_samples}. "
-                "Call resample_from_iv(..., num_samples=2) (or more), or use double_sample=False."
+                f"The {self.estimator} estimator needs at least 2 resampled states per step, got S={num_samples}. "
+                "Call resample_from_iv(..., num_samples=2) (or more), or use estimator='mse'."
             )
         others = self._other_actor_keys()
         td = select_valid(tensordict, valid, [keys.action, keys.resampled_observation, *others])
@@ -192,9 +213,11 @@ class ResamplingIVLoss(LossModule):
             )
         residual = pred - action.unsqueeze(-2)  # [V, S, da]
         mse_elements = residual.pow(2).mean(-2)
-        if self.double_sample:
+        if self.estimator == "double_sample":
             half = num_samples // 2
             elements = residual[:, :half].mean(-2) * residual[:, half:].mean(-2)
+        elif self.estimator == "sample_mean":
+            elements = residual.mean(-2).pow(2)
         else:
             elements = mse_elements
         loss = reduce_elements(elements, valid, self.reduction)

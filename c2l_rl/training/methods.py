@@ -101,6 +101,7 @@ DEFAULT_CONFIG: dict = {
     "resampling": {
         "num_samples": 2,
         "double_sample": True,
+        "estimator": None,  # mse | double_sample | sample_mean (ResamplingIVLoss); None: from double_sample
         "batch_size": None,  # None: from memory_budget_mb and the env's footprint; else an upper bound
         "memory_budget_mb": DEFAULT_MEMORY_BUDGET_MB,
         "action_model": "residual_blocks",  # residual_blocks | policy (see resample_from_iv)
@@ -375,7 +376,8 @@ def _train_resampling(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
         memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"],
     )
     actor = make_actor(ctx.obs_dim, ctx.action_dim, ctx.cfg["actor"])
-    loss = ResamplingIVLoss(actor, double_sample=rs["double_sample"])
+    loss = ResamplingIVLoss(actor, estimator=rs.get("estimator"), double_sample=rs["double_sample"]
+                            if rs.get("estimator") is None else None)
     optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
     buffer = _buffer(loss, valid_steps(annotated, _MASK, "iv_mask"), train_cfg["batch_size"], ctx.seed)
     log = train_loss(loss, buffer, optimizer, steps=train_cfg["steps"], log_every=train_cfg["log_every"],

@@ -189,3 +189,60 @@ def test_probabilistic_actor_is_played_with_its_deterministic_action():
     torch.testing.assert_close(out["loss_actor"], (r[:, :2].mean(1) * r[:, 2:].mean(1)).mean(), atol=1e-5, rtol=1e-4)
     out["loss_actor"].backward()
     assert net[0].weight.grad.abs().sum() > 0
+
+
+def test_sample_mean_value_and_estimator_validation():
+    actor = _actor()
+    data = _loss_batch()
+    valid = data["iv_mask"] & data["collector", "mask"]
+    r = actor.module(data["resampled_observation"][valid]) - data["action"][valid].unsqueeze(-2)
+    out = ResamplingIVLoss(actor, estimator="sample_mean")(data)
+    torch.testing.assert_close(out["loss_actor"], r.mean(1).pow(2).mean())
+    assert ResamplingIVLoss(actor, estimator="double_sample").double_sample is True
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        ResamplingIVLoss(actor, estimator="median")
+    with pytest.raises(ValueError, match="contradicts"):
+        ResamplingIVLoss(actor, estimator="sample_mean", double_sample=True)
+
+
+def test_sample_mean_bias_is_the_variance_over_draws_divided_by_s():
+    """E|r_bar|^2 = |E r|^2 + tr Var(r) / S for S independent draws (a fixed linear policy)."""
+    g = torch.Generator().manual_seed(1)
+    steps, s, ds = 20000, 4, 3
+    centre = torch.randn(steps, 1, ds, generator=g)
+    resampled = centre + 0.5 * torch.randn(steps, s, ds, generator=g)  # draws around each step's centre
+    weight = torch.tensor([[1.0, -2.0, 0.5]])
+    action = (centre.squeeze(1) @ weight.T) + 0.3  # E[r | step] = -0.3 for every step
+    lin = nn.Linear(3, 1, bias=False)
+    with torch.no_grad():
+        lin.weight.copy_(weight)
+    data = TensorDict(action=action, resampled_observation=resampled, iv_mask=torch.ones(steps, dtype=torch.bool),
+                      batch_size=[steps])
+    value = float(ResamplingIVLoss(lin, estimator="sample_mean")(data)["loss_actor"].detach())
+    expected = 0.3**2 + 0.25 * float(weight.pow(2).sum()) / s
+    assert value == pytest.approx(expected, rel=0.03)
+    unbiased = float(ResamplingIVLoss(lin, estimator="double_sample")(data)["loss_actor"].detach())
+    assert unbiased == pytest.approx(0.3**2, abs=0.02)
+
+
+def test_double_sample_runs_off_on_fixed_draws_and_sample_mean_does_not():
+    """A network that can tell a step's two draws apart drives r_1 . r_2 below 0 (its population minimum)."""
+    g = torch.Generator().manual_seed(2)
+    steps = 256
+    data = TensorDict(action=torch.randn(steps, 1, generator=g),
+                      resampled_observation=torch.randn(steps, 2, 3, generator=g),
+                      iv_mask=torch.ones(steps, dtype=torch.bool), batch_size=[steps])
+    finals = {}
+    for estimator in ("double_sample", "sample_mean"):
+        torch.manual_seed(0)
+        net = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, 1))
+        loss = ResamplingIVLoss(net, estimator=estimator)
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+        for _ in range(600):
+            opt.zero_grad()
+            value = loss(data)["loss_actor"]
+            value.backward()
+            opt.step()
+        finals[estimator] = float(value)
+    assert finals["double_sample"] < -1.0  # ran off: far below any achievable (E r)^2 >= 0
+    assert 0.0 <= finals["sample_mean"] < 1.0
