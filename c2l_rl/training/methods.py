@@ -45,7 +45,7 @@ from c2l_rl.data.resampling import (
     resample_from_iv,
 )
 from c2l_rl.objectives.minimax import MinimaxIVLoss
-from c2l_rl.objectives.resampling import ResamplingIVLoss
+from c2l_rl.objectives.resampling import ESTIMATORS, ResamplingIVLoss
 from c2l_rl.optim.optimistic import OptimisticAdam
 from c2l_rl.training.dml import train_dml_il
 from c2l_rl.training.convergence import ConvergenceMonitor, MomentViolation, split_trajectories
@@ -59,6 +59,7 @@ __all__ = [
     "DEFAULT_CONFIG",
     "METHODS",
     "MethodSpec",
+    "resampling_estimator",
     "LAG_SOURCES",
     "TrainContext",
     "lag_source",
@@ -100,8 +101,7 @@ DEFAULT_CONFIG: dict = {
     },
     "resampling": {
         "num_samples": 2,
-        "double_sample": True,
-        "estimator": None,  # mse | double_sample | sample_mean (ResamplingIVLoss); None: from double_sample
+        "estimator": "auto",  # auto | mse | double_sample | sample_mean (ResamplingIVLoss; see resampling_estimator)
         "batch_size": None,  # None: from memory_budget_mb and the env's footprint; else an upper bound
         "memory_budget_mb": DEFAULT_MEMORY_BUDGET_MB,
         "action_model": "residual_blocks",  # residual_blocks | policy (see resample_from_iv)
@@ -228,6 +228,10 @@ def resolve_config(cfg) -> dict:
             raise ValueError(f"cfg[{section!r}] must be a mapping, got {values!r}.")
         defaults.update(values)
     mm, rs = out["minimax"], out["resampling"]
+    if "double_sample" in rs:
+        raise ValueError("resampling.double_sample was replaced by resampling.estimator ('auto', 'mse', "
+                         "'double_sample' or 'sample_mean'); set that instead.")
+    resampling_estimator(rs["estimator"], [])  # validates the name
     if mm["adversary_instrument"] not in INSTRUMENTS:
         raise ValueError(
             f"minimax.adversary_instrument must be one of {INSTRUMENTS}, got {mm['adversary_instrument']!r}."
@@ -364,6 +368,27 @@ def _train_minimax(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
     return actor, log
 
 
+def resampling_estimator(estimator: str, hidden_sizes) -> str:
+    """The :class:`~c2l_rl.ResamplingIVLoss` estimator of C2L / DoubIL; ``"auto"`` decides by the policy class.
+
+    ``"auto"``: ``"double_sample"`` (unbiased) for a linear policy, whose loss on a fixed set of draws has
+    a minimum (the spread of the states between steps outweighs the spread of a step's draws), and
+    ``"sample_mean"`` (bounded below, bias ``Var / S``) for a network, which can tell a step's draws apart
+    and run the double-sample loss off to minus infinity.
+
+    Examples:
+        >>> resampling_estimator("auto", []), resampling_estimator("auto", [256, 256])
+        ('double_sample', 'sample_mean')
+        >>> resampling_estimator("mse", [64])
+        'mse'
+    """
+    if estimator == "auto":
+        return "sample_mean" if list(hidden_sizes or []) else "double_sample"
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"resampling.estimator must be 'auto' or one of {ESTIMATORS}, got {estimator!r}.")
+    return estimator
+
+
 def _train_resampling(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
     if "sim_state" not in ctx.data.keys():
         raise ValueError(NO_SIM_STATE_MESSAGE)  # before training BC for nothing
@@ -376,8 +401,7 @@ def _train_resampling(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
         memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"],
     )
     actor = make_actor(ctx.obs_dim, ctx.action_dim, ctx.cfg["actor"])
-    loss = ResamplingIVLoss(actor, estimator=rs.get("estimator"), double_sample=rs["double_sample"]
-                            if rs.get("estimator") is None else None)
+    loss = ResamplingIVLoss(actor, estimator=resampling_estimator(rs["estimator"], ctx.cfg["actor"]["hidden_sizes"]))
     optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
     buffer = _buffer(loss, valid_steps(annotated, _MASK, "iv_mask"), train_cfg["batch_size"], ctx.seed)
     log = train_loss(loss, buffer, optimizer, steps=train_cfg["steps"], log_every=train_cfg["log_every"],

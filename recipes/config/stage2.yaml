@@ -25,7 +25,7 @@ minimax:                # OptimisticAdam on the game min_pi max_f E[2 (a - pi(s)
   discriminator_penalty: 0.0
 resampling:             # C2L, DoubIL: rollouts of the BC policy from s_{t-k} (c2l_rl.resample_from_iv)
   num_samples: 2
-  double_sample: true
+  estimator: auto      # auto: double_sample (unbiased) for a linear policy, sample_mean (bounded) for a network
   batch_size: null      # states restored per batched env; null = the library chooses (the env group sets it)
 dml:                    # DML-IL (methods dml_il, dml_il_true; c2l_rl.training.dml.train_dml_il). The policy uses train.*
   history: 1            # H observations per window of the history policy (torchrl CatFrames); 1 = pi(s_t)

@@ -63,7 +63,7 @@ def test_old_configs_and_dictconfigs_get_the_new_keys_with_defaults():
            "train": {"steps": 10, "batch_size": 8, "lr": 1e-3, "weight_decay": 0.0, "log_every": 5},
            "minimax": {"lr": 1e-3, "betas": [0.0, 0.01], "lr_schedule": "constant", "bc_coeff": 0.0,
                        "discriminator_penalty": 0.0},
-           "resampling": {"num_samples": 2, "double_sample": True, "batch_size": 1024}}
+           "resampling": {"num_samples": 2, "estimator": "auto", "batch_size": 1024}}
     resolved = resolve_config(OmegaConf.create(old))
     assert resolved["minimax"]["betas"] == [0.0, 0.01] and resolved["minimax"]["warm_start"] is True
     assert resolved["minimax"]["adversary_instrument"] == "state" and resolved["resampling"]["batch_size"] == 1024
@@ -137,3 +137,14 @@ def test_methods_registry_dispatch_and_lags():
         assert calls == [("toy_iv", 4, 7)]
     finally:
         METHODS.pop("toy_iv")
+
+
+def test_resampling_estimator_auto_rule_and_the_old_key():
+    from c2l_rl.training.methods import resampling_estimator, resolve_config
+
+    assert resampling_estimator("auto", []) == "double_sample"
+    assert resampling_estimator("auto", [256, 256]) == "sample_mean"
+    with pytest.raises(ValueError, match="resampling.estimator must be"):
+        resolve_config({"resampling": {"estimator": "median"}})
+    with pytest.raises(ValueError, match="replaced by resampling.estimator"):
+        resolve_config({"resampling": {"double_sample": True}})
