@@ -113,12 +113,12 @@ def load_sweep(results: Path, sweep: str, profile: str, *, include_dirty: bool =
     if dirty:
         print(f"{sweep}/{profile}: left out {dirty} rows computed from uncommitted code (+dirty)", file=sys.stderr)
     for env, rows in by_env.items():
-        by_group = defaultdict(set)  # T2 settings differ by design (their noise); T1 studies share one
+        by_group = defaultdict(set)  # T2 settings (their noise) and methods (their sections) differ by design
         for r in rows:
-            by_group[r.get("setting", "")].add(r["settings_hash"])
+            by_group[(r.get("setting", ""), r.get("method", ""))].add(r["settings_hash"])
         for group, hashes in by_group.items():
             if len(hashes) > 1:
-                where = f"{sweep}/{profile}/{env}" + (f" setting={group}" if group else "")
+                where = f"{sweep}/{profile}/{env}" + "".join(f" {k}={v}" for k, v in zip(("setting", "method"), group) if v)
                 warnings.warn(f"{where}: rows from {len(hashes)} different settings are mixed ({sorted(hashes)}), "
                               "e.g. a retrained expert or a changed option; re-run the sweep or use a separate tag.",
                               stacklevel=2)

@@ -59,7 +59,37 @@ RESAMPLING_METHODS = ("c2l", "doubil")
 EVAL_KEYS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "trajectory_error_confounded",
              "J", "J_std", "J_expert", "J_random", "J_normalized", "reference")
 
+#: The Stage II config sections that each method reads. The others stay out of its settings hash, so a
+#: change of one method's options (say ``resampling``) makes only that method's rows stale.
+METHOD_SECTIONS = {
+    "bc": ("actor", "train"),
+    "doubil": ("actor", "train", "resampling"),
+    "c2l": ("actor", "train", "resampling"),
+    "residuil": ("actor", "discriminator", "train", "minimax"),
+    "c2l_star": ("actor", "discriminator", "train", "minimax"),
+    "dml_il": ("actor", "train", "dml"),
+    "dml_il_true": ("actor", "train", "dml"),
+}
+STAGE2_SECTIONS = ("actor", "discriminator", "train", "minimax", "resampling", "dml")
+#: Stage I's options (config/stage1.yaml): they matter only to the methods that take Stage I's lag.
+STAGE1_KEYS = ("max_lag", "alpha", "instrument", "regression")
+
 sweep_cells.register_sweep_groups("policy")
+
+
+def ignored_keys(method: str) -> tuple[str, ...]:
+    """The config entries that cannot change ``method``'s numbers (left out of its settings hash).
+
+    Examples:
+        >>> ignored_keys("bc")
+        ('discriminator', 'minimax', 'resampling', 'dml', 'max_lag', 'alpha', 'instrument', 'regression')
+        >>> ignored_keys("c2l")
+        ('discriminator', 'minimax', 'dml')
+    """
+    if method not in METHOD_SECTIONS:
+        raise ValueError(f"method must be one of {sorted(METHOD_SECTIONS)}, got {method!r}.")
+    ignored = tuple(section for section in STAGE2_SECTIONS if section not in METHOD_SECTIONS[method])
+    return ignored + (STAGE1_KEYS if lag_source(method) != "stage1" else ())
 
 
 def cell_name(cfg) -> str:
@@ -195,7 +225,7 @@ def learn_and_evaluate(cfg: dict) -> dict:
 @hydra.main(config_path="config", config_name="sweep_policy", version_base=None)
 def main(cfg) -> dict:
     return sweep_cells.run_cell(cfg, sweep="policy", cell_keys=CELL_KEYS, name=cell_name(cfg),
-                                compute=learn_and_evaluate)
+                                compute=learn_and_evaluate, ignore_keys=ignored_keys(str(cfg["method"])))
 
 
 if __name__ == "__main__":

@@ -197,3 +197,17 @@ def test_committed_rows_stay_readable():
     assert "**Linear, confounded: `mse_confounded`**" in table and "| BC |" in table and "| C2L* |" in table
     assert "| 3 | normal | 50 |" in plot_results.iv_table(iv)
 
+
+
+def test_every_method_has_its_sections_and_other_sections_stay_out_of_its_hash():
+    from c2l_rl.training.methods import METHODS
+
+    assert set(sweep_policy.METHOD_SECTIONS) == set(METHODS)
+    assert "resampling" in sweep_policy.ignored_keys("c2l_star") and "resampling" not in sweep_policy.ignored_keys("c2l")
+    assert "max_lag" in sweep_policy.ignored_keys("doubil") and "max_lag" not in sweep_policy.ignored_keys("dml_il")
+    base = {"method": "bc", "seed": 0, "actor": {"h": [256]}, "resampling": {"estimator": "auto"}}
+    changed = {**base, "resampling": {"estimator": "mse"}}
+    keys = sweep_policy.CELL_KEYS + sweep_policy.ignored_keys("bc")
+    assert sweep_cells.settings_of(base, keys) == sweep_cells.settings_of(changed, keys)
+    with pytest.raises(ValueError, match="method must be one of"):
+        sweep_policy.ignored_keys("gail")
