@@ -42,6 +42,7 @@ def run(cfg: dict) -> dict:
     env_name, env_kwargs, seed = cfg["env"], dict(cfg["env_kwargs"] or {}), int(cfg["seed"])
     torch.manual_seed(seed)
     start = time.perf_counter()
+    code = utils.code_version()  # at the start: the checkout may move while the job runs
     log_dir = utils.output_dir(f"outputs/c2l/{env_name}_seed{seed}")
     logger = utils.make_logger(cfg["logger"], name=f"{env_name}_seed{seed}", log_dir=log_dir, config=cfg)
     confounding = utils.confounding(cfg)
@@ -93,7 +94,7 @@ def run(cfg: dict) -> dict:
     print(utils.format_table(rows))
     seconds = time.perf_counter() - start
     peak_mb = utils.peak_memory_mb()
-    record = {"command": utils.command_line(), "code": utils.code_version(), "lag": lag, "rows": rows,
+    record = {"command": utils.command_line(), "code": code, "lag": lag, "rows": rows,
               "wall_s": seconds, "peak_memory_mb": peak_mb, "config": cfg}
     write_json_atomic(log_dir / "results.json", utils.json_safe(record))
     print(f"\ntotal wall time {seconds:.1f} s, peak memory {peak_mb:.0f} MiB; logs and results.json in {log_dir}")
