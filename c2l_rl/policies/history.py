@@ -20,11 +20,12 @@ Examples:
     >>> import torch
     >>> from c2l_rl import make_env
     >>> from c2l_rl.policies import make_history_actor
+    >>> _ = torch.manual_seed(0)
     >>> policy = make_history_actor(3, 2, history=4, cfg={"hidden_sizes": []})
     >>> env = make_env("Linear", seed=0)
     >>> td = env.rollout(5, policy)  # the policy stacks the windows itself (reset at step_count == 0)
     >>> offline = policy(td.exclude("action"))  # the same windows, offline (CatFrames unfolding)
-    >>> bool(torch.allclose(offline["action"], td["action"]))
+    >>> bool(torch.allclose(offline["action"], td["action"], atol=1e-6))  # float32 rounding of two code paths
     True
     >>> windowed = make_env("Linear", seed=0).append_transform(policy.env_transform())
     >>> windowed.rollout(5, policy)["observation_history"].shape  # or the env stacks them: [T, H * ds]

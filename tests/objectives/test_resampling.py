@@ -243,6 +243,6 @@ def test_double_sample_runs_off_on_fixed_draws_and_sample_mean_does_not():
             value = loss(data)["loss_actor"]
             value.backward()
             opt.step()
-        finals[estimator] = float(value)
+        finals[estimator] = float(value.detach())
     assert finals["double_sample"] < -1.0  # ran off: far below any achievable (E r)^2 >= 0
     assert 0.0 <= finals["sample_mean"] < 1.0
