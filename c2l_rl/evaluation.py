@@ -104,7 +104,8 @@ class ExpertReference:
         clean_runs, confounded_runs: the expert's seeded episodes (``confounded_runs`` is ``None``
             without ``confounding``).
         clean_targets, confounded_targets: the clean expert's actions on those runs' states.
-        J_expert, J_random, reference: the normalisation references (see :class:`PolicyEvaluation`).
+        J_expert, J_random: the normalisation references; ``source``: where they come from
+            (``PolicyEvaluation.reference``).
     """
 
     env_name: str
@@ -119,7 +120,7 @@ class ExpertReference:
     confounded_targets: tuple | None
     J_expert: float
     J_random: float
-    reference: str
+    source: str
 
     def check_matches(self, env_name: str, episodes: int, seed: int, max_steps: int, confounding, env_kwargs) -> None:
         """Raises ``ValueError`` unless this reference was made for exactly this evaluation setting."""
@@ -168,12 +169,13 @@ def expert_reference(
     if expert is None:
         kwargs = dict(env_kwargs or {})
         expert = load_expert(env_name, **(kwargs if env_name == "Linear" else {}))
-    episodes, seed, max_steps, env_kwargs = _check_setting(expert, "expert", env_name, episodes, seed, max_steps, env_kwargs)
+    episodes, seed, max_steps, env_kwargs = _check_setting(expert, "expert", env_name, episodes, seed, max_steps,
+                                                           env_kwargs)
     clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
     try:
         clean_runs = _episodes(clean_env, expert, episodes, seed, max_steps)
-        J_expert, J_random, reference = _references(env_name, env_kwargs, max_steps, clean_env, clean_runs,
-                                                    episodes, seed)
+        J_expert, J_random, source = _references(env_name, env_kwargs, max_steps, clean_env, clean_runs,
+                                                 episodes, seed)
     finally:
         clean_env.close()
     confounded_runs = confounded_targets = None
@@ -190,7 +192,7 @@ def expert_reference(
         confounding=None if confounding is None else dict(confounding), env_kwargs=env_kwargs,
         clean_runs=_slim(clean_runs), confounded_runs=None if confounded_runs is None else _slim(confounded_runs),
         clean_targets=tuple(_act(expert, run["observation"]) for run in clean_runs),
-        confounded_targets=confounded_targets, J_expert=J_expert, J_random=J_random, reference=reference,
+        confounded_targets=confounded_targets, J_expert=J_expert, J_random=J_random, source=source,
     )
 
 
@@ -238,7 +240,8 @@ def evaluate_policy(
         >>> result.mse_clean, result.mse_confounded, result.J_normalized
         (0.0, 0.0, 1.0)
     """
-    episodes, seed, max_steps, env_kwargs = _check_setting(policy, "policy", env_name, episodes, seed, max_steps, env_kwargs)
+    episodes, seed, max_steps, env_kwargs = _check_setting(policy, "policy", env_name, episodes, seed, max_steps,
+                                                           env_kwargs)
     if reference is None:
         reference = expert_reference(env_name, expert=expert, episodes=episodes, seed=seed, confounding=confounding,
                                      env_kwargs=env_kwargs, max_steps=max_steps)
@@ -267,7 +270,7 @@ def evaluate_policy(
         mse_clean=mse_clean, mse_confounded=mse_conf,
         trajectory_error_clean=traj_clean, trajectory_error_confounded=traj_conf,
         J=J, J_std=J_std, J_expert=J_expert, J_random=J_random, J_normalized=J_normalized,
-        reference=reference.reference,
+        reference=reference.source,
     )
 
 
@@ -291,7 +294,7 @@ _RUN_KEYS = ("observation", "step_count", ("next", "done"), ("next", "reward"))
 
 
 def _slim(runs) -> tuple:
-    """The runs with only :data:`_RUN_KEYS` (simulator states and the rest are dropped), so a kept reference is small."""
+    """The runs with only :data:`_RUN_KEYS` (simulator states and the rest dropped): a kept reference stays small."""
     return tuple(run.select(*_RUN_KEYS, strict=False) for run in runs)
 
 

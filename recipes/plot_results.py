@@ -319,6 +319,12 @@ def _save(fig, out: Path) -> Path:
 
 
 # ----------------------------------------------------------------------------- tables
+def iv_cell_order(key: tuple) -> tuple:
+    """Sort key of a T1 cell ``(d, distribution, N)``: by d, then the distributions' table order, then N."""
+    d, distribution, n = key
+    return d, DISTRIBUTION_ORDER.index(distribution) if distribution in DISTRIBUTION_ORDER else 99, n
+
+
 def iv_table(by_env: dict, *, weights: str = "ones") -> str:
     """Markdown: exact / valid accuracy per cell (d, distribution, N), one column pair per env; only the
     rows whose confounder has the k-TCN coefficients ``weights`` (empty string when there are none)."""
@@ -328,7 +334,7 @@ def iv_table(by_env: dict, *, weights: str = "ones") -> str:
         return ""
     envs = ordered_envs(by_env)
     keys = sorted({(r["duration"], r["distribution"], r["num_trajectories"]) for e in envs for r in by_env[e]},
-                  key=lambda k: (k[0], DISTRIBUTION_ORDER.index(k[1]) if k[1] in DISTRIBUTION_ORDER else 99, k[2]))
+                  key=iv_cell_order)
     head = "| d | distribution | N | " + " | ".join(f"{e} exact | {e} valid" for e in envs) + " |"
     lines = [head, "|" + "---|" * (3 + 2 * len(envs))]
     for key in keys:
@@ -361,9 +367,7 @@ def iv_comparison_table(by_env: dict, other_by_env: dict, *, label: str, other_l
              "|" + "---|" * 8]
     for env in ordered_envs(set(by_env) & set(other_by_env)):
         mine, theirs = iv_cells(by_env[env]), iv_cells(other_by_env[env])
-        keys = sorted(set(mine) & set(theirs), key=lambda k: (
-            k[0], DISTRIBUTION_ORDER.index(k[1]) if k[1] in DISTRIBUTION_ORDER else 99, k[2]))
-        for key in keys:
+        for key in sorted(set(mine) & set(theirs), key=iv_cell_order):
             cells = []
             for group in (mine[key], theirs[key]):
                 for flag in ("exact", "valid"):
@@ -771,20 +775,19 @@ def run(cfg: dict) -> list[Path]:
         if path is not None:
             written.append(path)
             print(f"wrote {path}")
-    if cfg["tables"] or cfg.get("results_md"):
+    if cfg["tables"]:
         text = tables_markdown(iv, policy, profile=p, mse_key=mse_key, baselines=baselines,
                                paired=cfg.get("paired", True))
-    if cfg["tables"]:
         tables = Path(cfg["tables"])
         tables.parent.mkdir(parents=True, exist_ok=True)
         tables.write_text(f"# Sweep tables (profile {p})\n\n" + text)
         written.append(tables)
         print(f"wrote {tables}")
     if cfg.get("results_md"):
+        # the block is what tests/test_results_md.py rebuilds (default baselines)
         block = block_name(profile=p, envs=cfg.get("envs"), mse_key=mse_key, compare=cfg.get("compare"))
-        if cfg.get("compare"):
-            text = block_markdown(Path(cfg["results"]), block_options(block), include_dirty=select["include_dirty"])
-        splice_block(Path(cfg["results_md"]), block, text)
+        content = block_markdown(Path(cfg["results"]), block_options(block), include_dirty=select["include_dirty"])
+        splice_block(Path(cfg["results_md"]), block, content)
         written.append(Path(cfg["results_md"]))
         print(f"updated the block {block!r} of {cfg['results_md']}")
     if not written:

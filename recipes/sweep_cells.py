@@ -58,6 +58,10 @@ log = logging.getLogger(__name__)
 
 SWEEP_CONFIG_DIR = utils.CONFIG_DIR / "sweep"
 
+#: The Stage II config sections (config/stage2.yaml and the env groups' overrides).
+STAGE2_SECTIONS = ("actor", "discriminator", "train", "minimax", "resampling", "dml")
+#: Stage I's options (config/stage1.yaml).
+STAGE1_KEYS = ("max_lag", "alpha", "instrument", "regression")
 #: Config keys that only change how a sweep runs, never its numbers (excluded from settings hashes).
 EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "profile_name", "tag", "allow_dirty")
 

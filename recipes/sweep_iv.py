@@ -41,7 +41,7 @@ log = logging.getLogger("sweep_iv")
 CELL_KEYS = ("env", "duration", "confounder_weights", "distribution", "num_trajectories", "rep")
 #: Config keys that do not change a cell's numbers: the study that asked for it (studies share
 #: cells, e.g. d=3 normal N=50), and the shared env group's Stage II sections.
-IGNORED_KEYS = ("study", "actor", "discriminator", "train", "minimax", "resampling")
+IGNORED_KEYS = ("study", *sweep_cells.STAGE2_SECTIONS)
 
 sweep_cells.register_sweep_groups("iv")
 

@@ -70,9 +70,6 @@ METHOD_SECTIONS = {
     "dml_il": ("actor", "train", "dml"),
     "dml_il_true": ("actor", "train", "dml"),
 }
-STAGE2_SECTIONS = ("actor", "discriminator", "train", "minimax", "resampling", "dml")
-#: Stage I's options (config/stage1.yaml): they matter only to the methods that take Stage I's lag.
-STAGE1_KEYS = ("max_lag", "alpha", "instrument", "regression")
 
 sweep_cells.register_sweep_groups("policy")
 
@@ -88,8 +85,9 @@ def ignored_keys(method: str) -> tuple[str, ...]:
     """
     if method not in METHOD_SECTIONS:
         raise ValueError(f"method must be one of {sorted(METHOD_SECTIONS)}, got {method!r}.")
-    ignored = tuple(section for section in STAGE2_SECTIONS if section not in METHOD_SECTIONS[method])
-    return ignored + (STAGE1_KEYS if lag_source(method) != "stage1" else ())
+    ignored = tuple(section for section in sweep_cells.STAGE2_SECTIONS if section not in METHOD_SECTIONS[method])
+    # Stage I's options matter only to the methods that take Stage I's lag
+    return ignored + (sweep_cells.STAGE1_KEYS if lag_source(method) != "stage1" else ())
 
 
 def cell_name(cfg) -> str:
