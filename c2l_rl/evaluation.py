@@ -28,12 +28,15 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import EnvBase
+from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from c2l_rl.aggregate import mean_std
+from c2l_rl.envs.batched import BatchedSimStateEnv
 from c2l_rl.envs.confounded import make_confounded_env
-from c2l_rl.envs.registry import env_info, make_env
+from c2l_rl.envs.gym import SimStateGymEnv
+from c2l_rl.envs.registry import env_info, make_base_env, make_env
+from c2l_rl.transforms.confounding import ConfoundingNoise
 from c2l_rl.experts import expert_record, load_expert
 from c2l_rl.validation import check_int, check_seed
 
@@ -171,21 +174,12 @@ def expert_reference(
         expert = load_expert(env_name, **(kwargs if env_name == "Linear" else {}))
     episodes, seed, max_steps, env_kwargs = _check_setting(expert, "expert", env_name, episodes, seed, max_steps,
                                                            env_kwargs)
-    clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
-    try:
-        clean_runs = _episodes(clean_env, expert, episodes, seed, max_steps)
-        J_expert, J_random, source = _references(env_name, env_kwargs, max_steps, clean_env, clean_runs,
-                                                 episodes, seed)
-    finally:
-        clean_env.close()
+    clean_runs = _episodes(env_name, env_kwargs, expert, episodes, seed, max_steps)
+    J_expert, J_random, source = _references(env_name, env_kwargs, max_steps, clean_runs, episodes, seed)
     confounded_runs = confounded_targets = None
     if confounding is not None:
-        conf_env = make_confounded_env(env_name, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs,
-                                       **dict(confounding))
-        try:
-            confounded_runs = _episodes(conf_env, expert, episodes, seed, max_steps, confounding=conf_env.transform)
-        finally:
-            conf_env.close()
+        confounded_runs = _episodes(env_name, env_kwargs, expert, episodes, seed, max_steps,
+                                    confounding=dict(confounding))
         confounded_targets = tuple(_act(expert, run["observation"]) for run in confounded_runs)
     return ExpertReference(
         env_name=env_name, episodes=episodes, seed=seed, max_steps=max_steps,
@@ -252,11 +246,7 @@ def evaluate_policy(
         reference.check_matches(env_name, episodes, seed, max_steps, confounding, env_kwargs)
     # also checks the policy's output
     mse_clean, traj_clean = _action_errors(policy, reference.clean_targets, reference.clean_runs)
-    clean_env = make_env(env_name, max_steps=max_steps, **env_kwargs)
-    try:
-        policy_runs = _episodes(clean_env, policy, episodes, seed, max_steps)
-    finally:
-        clean_env.close()
+    policy_runs = _episodes(env_name, env_kwargs, policy, episodes, seed, max_steps)
     mse_conf = traj_conf = None
     if reference.confounded_runs is not None:
         mse_conf, traj_conf = _action_errors(policy, reference.confounded_targets, reference.confounded_runs)
@@ -274,18 +264,67 @@ def evaluate_policy(
     )
 
 
-def _episodes(env: EnvBase, policy: Callable | None, episodes: int, seed: int, max_steps: int, *,
-              confounding: Any = None) -> list[TensorDictBase]:
-    """One rollout per seed ``seed + i`` (``policy=None``: uniform random actions, seeded too)."""
-    runs = []
-    with torch.random.fork_rng(devices=[]):
-        for i in range(episodes):
-            env.set_seed(seed + i)
+#: Episodes stepped together in one batched env (``BatchedSimStateEnv``): beyond ~16 copies the throughput
+#: is flat while each Bullet copy holds ~30 MB.
+EPISODE_BATCH = 10
+
+
+def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes: int, seed: int, max_steps: int,
+              *, confounding: dict | None = None) -> list[TensorDictBase]:
+    """Episode ``i`` starts from the episode of an env seeded ``seed + i`` (``policy=None``: uniform random actions).
+
+    Restorable gymnasium envs play up to :data:`EPISODE_BATCH` episodes at once (copy ``i`` seeded ``seed + i``,
+    one batched policy call per step; the confounders of a batch come from one stream seeded by its first
+    episode's seed); other envs play them one after the other (confounders seeded ``seed + i``).
+    """
+    with torch.random.fork_rng(devices=[]):  # building the envs draws from torch's generator: keep it as it was
+        first = make_base_env(env_name, **env_kwargs)
+        if not isinstance(first, SimStateGymEnv):
+            first.close()
+            return _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding)
+        runs = []
+        for lo in range(0, episodes, EPISODE_BATCH):
+            count = min(EPISODE_BATCH, episodes - lo)
+            copies = [first] if lo == 0 else [make_base_env(env_name, **env_kwargs)]
+            copies += [make_base_env(env_name, **env_kwargs) for _ in range(count - 1)]
+            base = BatchedSimStateEnv(copies, seed=seed + lo)
+            base.seed_copies([seed + lo + i for i in range(count)])
+            env = TransformedEnv(base, Compose(StepCounter(max_steps), RewardSum()))
             if confounding is not None:
-                confounding.set_seed(seed + i)
-            torch.manual_seed(seed + i)
-            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-                runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False))
+                env = TransformedEnv(env, ConfoundingNoise(**confounding, seed=seed + lo), auto_unwrap=False)
+            try:
+                torch.manual_seed(seed + lo)
+                with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                    batch = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True,
+                                        auto_cast_to_device=False)
+            finally:
+                env.close()
+            for row in batch.unbind(0):  # each copy up to its first end (the rollout resets finished copies)
+                done = row["next", "done"].reshape(row.shape[0], -1).any(-1)
+                end = int(done.nonzero()[0, 0]) + 1 if bool(done.any()) else row.shape[0]
+                runs.append(row[:end])
+    return runs
+
+
+def _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding) -> list:
+    if confounding is None:
+        env = make_env(env_name, max_steps=max_steps, **env_kwargs)
+        noise = None
+    else:
+        env = make_confounded_env(env_name, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs, **confounding)
+        noise = env.transform
+    runs = []
+    try:
+        with torch.random.fork_rng(devices=[]):
+            for i in range(episodes):
+                env.set_seed(seed + i)
+                if noise is not None:
+                    noise.set_seed(seed + i)
+                torch.manual_seed(seed + i)
+                with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                    runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False))
+    finally:
+        env.close()
     return runs
 
 
@@ -333,7 +372,7 @@ def _action_errors(policy, targets, runs) -> tuple[float, float]:
     return sq_sum / steps, sum(frobenius) / len(frobenius)
 
 
-def _references(env_name, env_kwargs, max_steps, env, expert_runs, episodes, seed) -> tuple[float, float, str]:
+def _references(env_name, env_kwargs, max_steps, expert_runs, episodes, seed) -> tuple[float, float, str]:
     """``J_expert``, ``J_random``: from the expert record when it applies, else measured."""
     if not env_kwargs:
         try:
@@ -345,6 +384,6 @@ def _references(env_name, env_kwargs, max_steps, env, expert_runs, episodes, see
             if rec_steps in (None, max_steps):
                 return float(record["J_expert"]["mean"]), float(record["J_random"]["mean"]), "expert record"
     J_expert = sum(float(run["next", "reward"].sum()) for run in expert_runs) / len(expert_runs)
-    random_runs = _episodes(env, None, episodes, seed, max_steps)
+    random_runs = _episodes(env_name, env_kwargs, None, episodes, seed, max_steps)
     J_random = sum(float(run["next", "reward"].sum()) for run in random_runs) / len(random_runs)
     return J_expert, J_random, "measured"

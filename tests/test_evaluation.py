@@ -130,3 +130,22 @@ def test_a_reference_for_another_setting_is_refused():
                         confounding=CONFOUNDING)
     with pytest.raises(ValueError, match="ExpertReference"):
         evaluate_policy(expert, "Linear", expert=expert, episodes=2, seed=0, max_steps=20, reference={})
+
+
+def test_gym_episodes_are_batched_and_start_where_single_seeded_envs_start(monkeypatch):
+    """Episode i of a batched evaluation starts from the episode of make_env(seed=seed + i) and ends at its
+    own first done (the batched rollout resets finished copies and goes on: those steps are cut)."""
+    monkeypatch.setattr(c2l_rl.evaluation, "EPISODE_BATCH", 2)  # 3 episodes: a batch of 2, then 1
+    runs = c2l_rl.evaluation._episodes("LunarLanderContinuous", {}, None, 3, 7, 300)  # random actions: they crash
+    single = c2l_rl.evaluation._sequential_episodes("LunarLanderContinuous", {}, None, 3, 7, 300, None)
+    assert len(runs) == 3
+    for run, alone in zip(runs, single):
+        assert torch.equal(run["observation"][0], alone["observation"][0])
+        done = run["next", "done"].flatten()
+        assert bool(done[-1]) and not bool(done[:-1].any())
+        assert run["step_count"][0].item() == 0 and run.shape[0] < 300
+    expert = load_expert("LunarLanderContinuous")
+    policy_runs = c2l_rl.evaluation._episodes("LunarLanderContinuous", {}, expert, 2, 7, 40)
+    alone = c2l_rl.evaluation._sequential_episodes("LunarLanderContinuous", {}, expert, 2, 7, 40, None)
+    for run, one in zip(policy_runs, alone):  # same dynamics; the batched matmul differs in the last bits only
+        torch.testing.assert_close(run["observation"], one["observation"], atol=1e-3, rtol=0)

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from functools import partial
 from typing import Callable
 
 import numpy as np
@@ -40,9 +39,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded
-from torchrl.envs import EnvBase, SerialEnv
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from c2l_rl.envs.batched import make_batched_env
 from c2l_rl.envs.registry import env_info, make_env
 from c2l_rl.envs.threads import keep_num_threads
 from c2l_rl.episodes import segment_episodes
@@ -79,8 +79,8 @@ ROLLOUT_ENV_FOOTPRINT_MB: dict[str, float] = {
     "AntBullet": 30.0,  # measured 29.4
 }
 
-#: Largest batch worth building per env: a vectorised env keeps getting faster, a SerialEnv of
-#: gym envs steps its sub-envs one by one (throughput flat from ~16 sub-envs, each costing build time).
+#: Largest batch worth building per env: a vectorised env keeps getting faster, a batch of
+#: gym envs steps its copies one by one (throughput flat from ~16 sub-envs, each costing build time).
 _MAX_USEFUL_BATCH: dict[str, int] = {"Linear": 4096}
 _MAX_USEFUL_SERIAL_BATCH = 64
 #: Footprint assumed for an env factory that does not state its own (a Bullet-sized env).
@@ -91,8 +91,8 @@ _UNKNOWN_FOOTPRINT_MB = 30.0
 class RolloutEnvFactory:
     """A callable ``batch -> env`` building the restorable rollout env of a shipped env.
 
-    ``Linear`` is vectorised (one env with ``batch_size=[batch]``); the gym envs run in a
-    ``SerialEnv`` of ``batch`` copies. :attr:`footprint_mb` (memory per sub-env) and
+    ``Linear`` is vectorised (one env with ``batch_size=[batch]``); the gym envs run as ``batch``
+    copies stepped together in one :class:`~c2l_rl.envs.batched.BatchedSimStateEnv`. :attr:`footprint_mb` (memory per sub-env) and
     :attr:`max_batch` let :func:`resample_from_iv` size the batch from a memory budget.
 
     Args:
@@ -126,7 +126,8 @@ class RolloutEnvFactory:
         kwargs = dict(self.env_kwargs or {})
         if self.env_name == "Linear":
             return make_env("Linear", batch_size=[batch], **kwargs)
-        return SerialEnv(batch, partial(make_env, self.env_name, **kwargs))
+        with torch.random.fork_rng(devices=[]):  # the copies' episode seeds never matter: every rollout is restored
+            return make_batched_env(self.env_name, batch, seed=0, **kwargs)
 
 
 #: The error for data without ``sim_state`` (e.g. a Minari dataset that records no simulator state).
@@ -191,10 +192,8 @@ def resample_from_iv(
     terminates before ``k`` steps, the terminal observation is kept.
 
     Cost: one restore and ``k`` env steps per rollout, plus one pass of ``policy`` over the
-    data for the residuals. Measured (one thread, shared CPU): ~15-27k restores/s on
-    ``make_env("Linear", batch_size=[1024])``, ~100 rollouts/s on LunarLander and ~220 on
-    HalfCheetah / Ant at lag 2 (a ``SerialEnv`` does not help in one process; a ``ParallelEnv``
-    spreads the restores over cores).
+    data for the residuals; the measured throughput is in RESULTS.md (a ``ParallelEnv`` spreads the
+    restores over cores).
 
     Args:
         env: the simulator, restorable with ``env.reset(td, set_state=True)`` (every

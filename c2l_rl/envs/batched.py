@@ -140,6 +140,26 @@ class BatchedSimStateEnv(EnvBase):
         self.sub_env_seeds = sub_env_seeds(int(seed), self.batch_size[0])
         self._seed_rngs = [np.random.default_rng(s) for s in self.sub_env_seeds]
 
+    def seed_copies(self, seeds: Sequence[int]) -> None:
+        """Seeds copy ``j`` with ``seeds[j]``: it then plays the episodes of ``make_base_env(name, seed=seeds[j])``.
+
+        ``set_seed(seed)`` derives independent copy seeds from one seed; this sets them one by one, e.g. so
+        that copy ``i`` plays the episode of a single env seeded ``seed + i`` (:func:`c2l_rl.evaluate_policy`).
+
+        Examples:
+            >>> from c2l_rl.envs.registry import make_base_env
+            >>> env = make_batched_env("LunarLanderContinuous", 2)
+            >>> env.seed_copies([5, 6])
+            >>> single = make_base_env("LunarLanderContinuous", seed=6)
+            >>> bool((env.reset()["observation"][1] == single.reset()["observation"]).all())
+            True
+        """
+        seeds = list(seeds)
+        if len(seeds) != self.batch_size[0]:
+            raise ValueError(f"seed_copies needs one seed per copy ({self.batch_size[0]}), got {len(seeds)}.")
+        self.sub_env_seeds = [check_seed(s, allow_none=False) for s in seeds]
+        self._seed_rngs = [np.random.default_rng(s) for s in self.sub_env_seeds]
+
     # ------------------------------------------------------------------ reset
     def _rows(self, tensordict: TensorDictBase | None, key: str) -> list[int]:
         n = self.batch_size[0]

@@ -1,6 +1,8 @@
 """resample_from_iv: simulator rollouts from s_{t-k}, their law, reproduction, masking and memory sizing."""
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -377,3 +379,18 @@ def test_draws_differ_on_a_bullet_env():
     draws, same = blocks["resampled_observation"][valid], alone["resampled_observation"][valid]
     assert (draws[:, 0] != draws[:, 1]).any(-1).all()
     assert torch.equal(same[:, 0], same[:, 1])
+
+
+def test_the_batched_rollout_env_gives_the_rollouts_of_a_serial_env():
+    """RolloutEnvFactory steps its copies in one BatchedSimStateEnv: the same draws as a SerialEnv, faster."""
+    data = collect_demonstrations("LunarLanderContinuous", load_expert("LunarLanderContinuous"), 2, max_steps=12,
+                                  seed=3, confounding=dict(duration=3, distribution="normal", scale=0.2))
+    annotated = IVFinder(lag=2)(data)
+    policy = load_expert("LunarLanderContinuous")
+    factory = RolloutEnvFactory("LunarLanderContinuous")
+    assert type(factory(3)).__name__ == "BatchedSimStateEnv"
+    batched = resample_from_iv(factory, policy, annotated.clone(), num_samples=3, seed=1, batch_size=4)
+    serial = resample_from_iv(SerialEnv(4, partial(make_env, "LunarLanderContinuous")), policy, annotated.clone(),
+                              num_samples=3, seed=1)
+    assert torch.equal(batched["resampled_observation"], serial["resampled_observation"])
+    assert batched["resampled_observation"][annotated["iv_mask"]].abs().sum() > 0
