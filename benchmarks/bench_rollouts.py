@@ -1,0 +1,127 @@
+"""CPU cost of Stage II's simulator rollouts, batched engine against the per-env ``SerialEnv`` path, in one run.
+
+Two measurements per env, each against its baseline measured in the same run (CPU seconds of this
+process, ``time.process_time``, so other jobs on the machine matter less):
+
+* **resampling** (C2L / DoubIL): :func:`c2l_rl.resample_from_iv` with ``action_model="policy"`` and
+  ``S = 2`` on confounded demonstrations, through :class:`~c2l_rl.data.resampling.RolloutEnvFactory`
+  (copies stepped together in one :class:`~c2l_rl.envs.batched.BatchedSimStateEnv`) and through a
+  ``SerialEnv`` of :func:`c2l_rl.make_env` envs of the same batch (the engine before). Rollouts per CPU
+  second at lags 1 and 2, for growing numbers of demonstrations (how the cost grows with the data), and
+  whether the two paths gave the same draws (they must: same restores, same actions);
+* **evaluation**: the seeded episodes of :func:`c2l_rl.evaluate_policy` with the shipped expert, batched
+  (``c2l_rl.evaluation.EPISODE_BATCH`` episodes at once) against one episode after another: env steps per
+  CPU second.
+
+Run: ``nice -n 5 python benchmarks/bench_rollouts.py`` (rows appended to
+``benchmarks/results/rollouts.jsonl``, the table written to ``benchmarks/results/rollouts.txt``) or
+``python benchmarks/bench_rollouts.py --envs LunarLanderContinuous --trajectories 2 --steps 50``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from functools import partial
+from pathlib import Path
+
+import torch
+from torchrl.envs import SerialEnv
+
+from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv
+from c2l_rl.data.resampling import RolloutEnvFactory
+from c2l_rl.evaluation import EPISODE_BATCH, _episodes, _sequential_episodes
+
+ENVS = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet")
+CONFOUNDING = dict(duration=3, distribution="normal", scale=0.2)
+RESULTS = Path(__file__).parent / "results"
+
+
+def resampling_rates(env_name: str, trajectories: int, steps: int, lag: int, batch: int) -> dict:
+    """Rollouts per CPU second of both engines on one dataset, and whether their draws agree."""
+    expert = load_expert(env_name)
+    data = collect_demonstrations(env_name, expert, trajectories, max_steps=steps, seed=0, confounding=CONFOUNDING)
+    annotated = IVFinder(lag=lag)(data)
+    rollouts = 2 * int(annotated["iv_mask"].sum())
+    engines = {
+        "batched": RolloutEnvFactory(env_name)(batch),
+        "serial": SerialEnv(batch, partial(make_env, env_name)),
+    }
+    draws, rates = {}, {}
+    for name, env in engines.items():
+        resample_from_iv(env, expert, annotated[:1, : lag + 2].clone(), seed=0, action_model="policy")  # warm-up
+        start = time.process_time()
+        out = resample_from_iv(env, expert, annotated.clone(), seed=0, action_model="policy")
+        rates[name] = rollouts / (time.process_time() - start)
+        draws[name] = out["resampled_observation"]
+        env.close()
+    return dict(kind="resampling", env=env_name, trajectories=trajectories, steps=steps, lag=lag, batch=batch,
+                rollouts=rollouts, batched=rates["batched"], serial=rates["serial"],
+                ratio=rates["batched"] / rates["serial"], identical=bool(torch.equal(draws["batched"], draws["serial"])))
+
+
+def evaluation_rates(env_name: str, episodes: int, steps: int) -> dict:
+    """Env steps per CPU second of the batched and the sequential evaluation episodes."""
+    expert = load_expert(env_name)
+    rates = {}
+    for name, run in (("batched", _episodes), ("sequential", _sequential_episodes)):
+        start = time.process_time()
+        runs = run(env_name, {}, expert, episodes, 0, steps) if name == "batched" else \
+            run(env_name, {}, expert, episodes, 0, steps, None)
+        rates[name] = sum(r.shape[0] for r in runs) / (time.process_time() - start)
+    return dict(kind="evaluation", env=env_name, episodes=episodes, steps=steps, episode_batch=EPISODE_BATCH,
+                batched=rates["batched"], sequential=rates["sequential"],
+                ratio=rates["batched"] / rates["sequential"])
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["resampling: rollouts per CPU second (S = 2, action_model='policy'); ratio = batched / serial",
+             f"{'env':24s} {'N x T':>9s} {'lag':>3s} {'batch':>5s} {'rollouts':>8s} {'batched':>8s} {'serial':>8s} "
+             f"{'ratio':>6s} identical"]
+    for r in rows:
+        if r["kind"] == "resampling":
+            lines.append(f"{r['env']:24s} {r['trajectories']:>4d}x{r['steps']:<4d} {r['lag']:>3d} {r['batch']:>5d} "
+                         f"{r['rollouts']:>8d} {r['batched']:>8.0f} {r['serial']:>8.0f} {r['ratio']:>6.2f} "
+                         f"{r['identical']}")
+    lines += ["", "evaluation: env steps per CPU second (the shipped expert); ratio = batched / sequential",
+              f"{'env':24s} {'episodes':>8s} {'steps':>5s} {'batched':>8s} {'sequential':>10s} {'ratio':>6s}"]
+    for r in rows:
+        if r["kind"] == "evaluation":
+            lines.append(f"{r['env']:24s} {r['episodes']:>8d} {r['steps']:>5d} {r['batched']:>8.0f} "
+                         f"{r['sequential']:>10.0f} {r['ratio']:>6.2f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", default=list(ENVS))
+    parser.add_argument("--trajectories", nargs="+", type=int, default=[2, 4, 8],
+                        help="demonstrations per resampling run (the data-size axis)")
+    parser.add_argument("--steps", type=int, default=100, help="steps per demonstration")
+    parser.add_argument("--batch", type=int, default=32, help="copies per rollout env")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--eval-steps", type=int, default=300)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for env_name in args.envs:
+        for lag in (1, 2):
+            for n in args.trajectories:
+                rows.append(resampling_rates(env_name, n, args.steps, lag, args.batch))
+                print(table(rows[-1:]).splitlines()[2], flush=True)
+        rows.append(evaluation_rates(env_name, args.episodes, args.eval_steps))
+        print(table(rows[-1:]).splitlines()[-1], flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "rollouts.jsonl", "a") as f:
+        for row in rows:
+            f.write(json.dumps(dict(row, date=time.strftime("%Y-%m-%d"))) + "\n")
+    text = table(rows)
+    (args.out / "rollouts.txt").write_text(f"# generated by benchmarks/bench_rollouts.py ({time.strftime('%Y-%m-%d')}, "
+                                           f"torch threads 1)\n{text}\n")
+    print(text)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
