@@ -182,6 +182,54 @@ def _lag_at(run: dict, alpha: float | None) -> int | None:
     return next((k for k, p in enumerate(run["p"], start=1) if p > alpha), None)
 
 
+#: Per env, the size datasets below this seed are the ones the session-8 diagnosis of the linear moment test
+#: looked at (RESULTS.md -> Session 8); the datasets from this seed on were collected after it, to confirm it.
+DIAGNOSED_BELOW = {"LunarLanderContinuous": 100_027, "HalfCheetahBullet": 100_024, "AntBullet": 100_024}
+#: The component tests of a row (their p-values are recorded per lag) and the p-value key of each.
+COMPONENTS = (("moment", "p_moment"), ("linear moment", "p_linear"), ("hsic", "p_hsic"))
+
+
+def _bonferroni(p_values) -> float:
+    ran = [p for p in p_values if p == p]  # NaN: the test did not run
+    return min(1.0, len(ran) * min(ran)) if ran else math.nan
+
+
+def component_size_lines(rows: list[dict], ns, envs) -> list[str]:
+    """Duration-1 rejection rate of each component test at the row's level, and of the decision without the
+    linear moment test (moment alone), for the diagnosed and the confirming datasets apart.
+
+    >>> row = dict(kind="size", env="AntBullet", seed=100030, runs=[dict(N=10, alpha=0.01, p=[0.001, 0.5],
+    ...            p_moment=[0.2, 0.5], p_linear=[0.0005, 0.9], p_hsic=[0.3, 0.3])])
+    >>> component_size_lines([row], [10], ["AntBullet"])[-2]
+    '| AntBullet | 10 | from 100024 | 1 | 0.50 (1/2) | 0.00 (0/2) | 0.50 (1/2) | 0.00 (0/2) | 0.00 (0/2) |'
+    """
+    lines = ["\n### Size by component test (duration 1, every lag valid), at the default level\n",
+             "Share of (dataset, lag) tests each component rejects. The deciding p-value is the Bonferroni "
+             "combination of the tests that ran (moment and linear moment for the default instrument); the last "
+             "column drops the linear moment test. The datasets below the seed in `seeds` are those the diagnosis "
+             "looked at (`DIAGNOSED_BELOW`), the others were collected after it.\n",
+             "| env | N | seeds | datasets | decision | moment | linear moment | hsic (not deciding) | "
+             "moment alone |", "|---|---|---|---|---|---|---|---|---|"]
+    for env in envs:
+        for n in ns:
+            split = DIAGNOSED_BELOW.get(env, SEED_BASE)
+            for label, fresh in ((f"below {split}", False), (f"from {split}", True)):
+                runs = [r for row in rows if row["env"] == env and row["kind"] == "size"
+                        and (row["seed"] >= split) == fresh for r in row["runs"]
+                        if r["N"] == n and "p_moment" in r]
+                if not runs:
+                    continue
+                cells = [_fmt_rate(sum(p <= r["alpha"] for r in runs for p in r["p"]),
+                                   sum(len(r["p"]) for r in runs))]
+                for _, key in COMPONENTS:
+                    flags = [p <= r["alpha"] for r in runs for p in r[key]]
+                    cells.append(_fmt_rate(sum(flags), len(flags)))
+                alone = [_bonferroni([p]) <= r["alpha"] for r in runs for p in r["p_moment"]]
+                cells.append(_fmt_rate(sum(alone), len(alone)))
+                lines.append(f"| {env} | {n} | {label} | {len(runs)} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
     rows = _rows(path or RESULTS / "stage1_gym.jsonl")
     if not rows:
@@ -235,6 +283,8 @@ def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
                 if any(c != "-" for c in cells):
                     lines.append(f"| {d} | {n} | " + " | ".join(cells) + " |")
         lines.append("")
+    if alpha is None:
+        lines += component_size_lines(rows, ns, envs)
     secs = [(row["env"], r["N"], r["seconds"]) for row in rows for r in row["runs"] if "seconds" in r]
     lines.append("### Stage I wall time per dataset (median seconds, shared 2-core machine)\n")
     lines.append("| env | " + " | ".join(f"N = {n}" for n in ns) + " |")
