@@ -93,8 +93,8 @@ DEFAULT_FOLDS = 2
 MAX_BLOCKS = 300
 #: Nystrom landmarks of the instrument features ``W(z)`` (moment test and IV stage).
 INSTRUMENT_FEATURES = 300
-#: Linear directions of ``z`` are tested on their own as well where their out-of-fold ``R^2`` is at most
-#: this multiple of the largest ``R^2`` the full moment test accepts.
+#: Linear directions of ``z`` are tested on their own as well (reported, not deciding) where their
+#: out-of-fold ``R^2`` is at most this multiple of the largest ``R^2`` the full moment test accepts.
 LINEAR_R2_FACTOR = 2.0
 #: Nystrom landmarks of the state features that predict ``W(z)`` (the instrument's null directions).
 NULL_STATE_FEATURES = 300
@@ -254,8 +254,8 @@ class _Search:
             note = moment.note or f"{m} null directions of W(z), out-of-fold R^2 <= {r2_max:.3f}"
             outcomes.append(TestOutcome("moment", moment.statistic, moment.df, moment.p_value,
                                         used=self.test in ("moment", "combined"), note=note))
-            # the same test within the linear span of z: the exact null space of a linear system. Its
-            # directions are kept where their out-of-fold R^2 is at most twice the largest of the full test.
+            # the same test within the linear span of z, reported only: where its looser R^2 screen let it run
+            # on duration-1 data (every lag valid) it rejected valid lags (RESULTS.md, Session 8).
             dz = self.num_linear
             C_lin, r2_lin = null_directions_from_moments(
                 state_grams, [c[:, :dz] for c in cross], total[1:dz + 1, 1:dz + 1], total[0, 1:dz + 1], n,
@@ -269,7 +269,7 @@ class _Search:
                 note_lin = (f"no direction of z with out-of-fold R^2 <= {LINEAR_R2_FACTOR * r2_max:.3f} "
                             f"(smallest {float(r2_lin[0]):.3f})")
             outcomes.append(TestOutcome("linear moment", linear.statistic, linear.df, linear.p_value,
-                                        used=self.test in ("moment", "combined"), note=note_lin))
+                                        used=False, note=note_lin))
             tested = residual @ residual_directions(residual)
         phi = KernelFeatureMap.fit(
             tested, kind="nystrom", num_features=min(HSIC_RESIDUAL_FEATURES, n), seed=self.seeds[5] + k

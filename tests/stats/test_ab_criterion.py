@@ -123,7 +123,8 @@ def test_result_fields_table_and_defaults():
         names = [o.name for o in t.tests]
         assert names == ["moment", "linear moment", "hsic"]
         assert t.moment_df > 0 and t.num_blocks >= 10 and not math.isnan(t.hsic_p_value)
-        assert [o.used for o in t.tests] == [True, True, False]  # HSIC is reported, not deciding
+        assert [o.used for o in t.tests] == [True, False, False]  # linear moment and HSIC: reported only
+        assert t.p_value == t.outcome("moment").p_value
     table = result.table()
     assert "<- instrument s_{t-2}" in table and table.count("reject") == 1
     assert "moment p" in table and "hsic p" in table and "null directions" in table
@@ -153,7 +154,7 @@ def test_custom_keys_and_test_options():
     hsic_only = find_valid_iv(renamed, max_lag=3, seed=0, test="hsic", keys=keys)
     assert hsic_only.p_values == [t.hsic_p_value for t in hsic_only.tests]
     combined = find_valid_iv(renamed, max_lag=3, seed=0, test="combined", keys=keys)
-    assert all(all(o.used for o in t.tests) for t in combined.tests)
+    assert all([o.name for o in t.tests if o.used] == ["moment", "hsic"] for t in combined.tests)
 
 
 # ------------------------------------------------------------------ validation
