@@ -32,12 +32,11 @@ from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from c2l_rl.aggregate import mean_std
-from c2l_rl.envs.batched import BatchedSimStateEnv
+from c2l_rl.envs.batched import BatchedSimStateEnv, make_batched_env
 from c2l_rl.envs.confounded import make_confounded_env
-from c2l_rl.envs.gym import SimStateGymEnv
-from c2l_rl.envs.registry import env_info, make_base_env, make_env
-from c2l_rl.transforms.confounding import ConfoundingNoise
+from c2l_rl.envs.registry import env_info, make_env
 from c2l_rl.experts import expert_record, load_expert
+from c2l_rl.transforms.confounding import ConfoundingNoise
 from c2l_rl.validation import check_int, check_seed
 
 __all__ = ["ExpertReference", "PolicyEvaluation", "evaluate_policy", "expert_reference"]
@@ -278,16 +277,13 @@ def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes
     episode's seed); other envs play them one after the other (confounders seeded ``seed + i``).
     """
     with torch.random.fork_rng(devices=[]):  # building the envs draws from torch's generator: keep it as it was
-        first = make_base_env(env_name, **env_kwargs)
-        if not isinstance(first, SimStateGymEnv):
-            first.close()
-            return _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding)
         runs = []
         for lo in range(0, episodes, EPISODE_BATCH):
             count = min(EPISODE_BATCH, episodes - lo)
-            copies = [first] if lo == 0 else [make_base_env(env_name, **env_kwargs)]
-            copies += [make_base_env(env_name, **env_kwargs) for _ in range(count - 1)]
-            base = BatchedSimStateEnv(copies, seed=seed + lo)
+            base = make_batched_env(env_name, count, seed=seed + lo, **env_kwargs)
+            if not isinstance(base, BatchedSimStateEnv):  # no batched engine for this env
+                base.close()
+                return _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding)
             base.seed_copies([seed + lo + i for i in range(count)])
             env = TransformedEnv(base, Compose(StepCounter(max_steps), RewardSum()))
             if confounding is not None:
