@@ -35,6 +35,7 @@ from c2l_rl.aggregate import mean_std
 from c2l_rl.envs.batched import BatchedSimStateEnv, make_batched_env
 from c2l_rl.envs.confounded import make_confounded_env
 from c2l_rl.envs.registry import env_info, make_env
+from c2l_rl.envs.threads import one_thread
 from c2l_rl.experts import expert_record, load_expert
 from c2l_rl.transforms.confounding import ConfoundingNoise
 from c2l_rl.validation import check_int, check_seed
@@ -274,9 +275,11 @@ def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes
 
     Restorable gymnasium envs play up to :data:`EPISODE_BATCH` episodes at once (copy ``i`` seeded ``seed + i``,
     one batched policy call per step; the confounders of a batch come from one stream seeded by its first
-    episode's seed); other envs play them one after the other (confounders seeded ``seed + i``).
+    episode's seed); other envs play them one after the other (confounders seeded ``seed + i``). The episodes
+    run one torch thread, so they do not depend on the thread count.
     """
-    with torch.random.fork_rng(devices=[]):  # building the envs draws from torch's generator: keep it as it was
+    # building the envs draws from torch's generator: keep it as it was
+    with one_thread(), torch.random.fork_rng(devices=[]):
         runs = []
         for lo in range(0, episodes, EPISODE_BATCH):
             count = min(EPISODE_BATCH, episodes - lo)

@@ -29,7 +29,7 @@ from torchrl.envs.utils import ExplorationType
 from c2l_rl.envs.batched import make_batched_env
 from c2l_rl.data.layout import MASK_KEY, TRAJ_IDS_KEY
 from c2l_rl.envs.registry import make_base_env
-from c2l_rl.envs.threads import keep_num_threads
+from c2l_rl.envs.threads import one_thread
 from c2l_rl.transforms.confounding import ConfoundingNoise
 from c2l_rl.validation import check_int, check_seed
 
@@ -161,7 +161,8 @@ def collect_demonstrations(
     broken by env index); episodes still running when the last one completes are
     dropped, so with fixed-length episodes a ``num_envs`` dividing ``num_trajectories``
     wastes no step. The result is a pure function of ``seed`` and ``num_envs`` (env,
-    confounders and any policy randomness are seeded from it).
+    confounders and any policy randomness are seeded from it), whatever torch's thread count
+    (the rollout runs one thread: :func:`c2l_rl.envs.threads.one_thread`).
 
     Args:
         env: an env name (see :func:`c2l_rl.make_env`), a TorchRL env, or a factory
@@ -218,7 +219,7 @@ def collect_demonstrations(
     env.set_seed(seed)
     cn.set_seed(seed)
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    with torch.random.fork_rng(devices=[]):
+    with one_thread(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         collector = Collector(
             env,
@@ -231,8 +232,7 @@ def collect_demonstrations(
         try:
             batches = _collect_until(collector, num_trajectories, progress=progress)
         finally:
-            with keep_num_threads():
-                collector.shutdown(close_env=owns_env)
+            collector.shutdown(close_env=owns_env)
     return _assemble(batches, num_trajectories)
 
 

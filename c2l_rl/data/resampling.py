@@ -44,7 +44,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from c2l_rl.envs.batched import make_batched_env
 from c2l_rl.envs.registry import env_info, make_env
-from c2l_rl.envs.threads import keep_num_threads
+from c2l_rl.envs.threads import one_thread
 from c2l_rl.episodes import segment_episodes
 from c2l_rl.validation import check_int, check_positive_float, check_seed
 
@@ -313,19 +313,19 @@ def resample_from_iv(
         starts[:, starts.shape[-1] - noise_entries] = fresh
 
     own_env = not isinstance(env, EnvBase)
-    if own_env:
-        if not callable(env):
-            raise ValueError(f"env must be a TorchRL env or a callable batch -> env, got {type(env).__name__}.")
-        allowed = rollout_batch_size(env, memory_budget_mb=memory_budget_mb, num_rollouts=starts.shape[0])
-        factory = env
-        env = factory(allowed if batch_size is None else min(batch_size, allowed))
-        if not isinstance(env, EnvBase):
-            raise ValueError(f"The env factory must return a TorchRL env, got {type(env).__name__}.")
-    try:
-        states = _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key)
-    finally:
+    if own_env and not callable(env):
+        raise ValueError(f"env must be a TorchRL env or a callable batch -> env, got {type(env).__name__}.")
+    with one_thread():  # the rollouts' float rounding then does not depend on the thread count
         if own_env:
-            with keep_num_threads():
+            allowed = rollout_batch_size(env, memory_budget_mb=memory_budget_mb, num_rollouts=starts.shape[0])
+            factory = env
+            env = factory(allowed if batch_size is None else min(batch_size, allowed))
+            if not isinstance(env, EnvBase):
+                raise ValueError(f"The env factory must return a TorchRL env, got {type(env).__name__}.")
+        try:
+            states = _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key)
+        finally:
+            if own_env:
                 env.close()
     out = torch.zeros(n_traj, horizon, num_samples, obs.shape[-1], dtype=obs.dtype, device=obs.device)
     out[idx_n, idx_t] = states.to(device=obs.device, dtype=obs.dtype).reshape(idx_n.numel(), num_samples, -1)

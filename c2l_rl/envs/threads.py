@@ -1,10 +1,15 @@
-"""Keeping torch's intra-op thread count across TorchRL batched-env shutdowns.
+"""Torch's intra-op thread count around env work: kept across shutdowns, and one thread in rollouts.
 
 Closing a ``SerialEnv``/``ParallelEnv`` that owns its workers raises torch's thread count
 back towards the process's initial one (``torchrl._THREAD_POOL_INIT``), undoing a
 ``torch.set_num_threads(1)`` made by the caller. On a machine whose other cores are busy,
 the extra OpenMP threads then make every later matmul wait at a barrier (the slowdown is
 measured in ``docs/sim_state.md``). Wrap the shutdown in :func:`keep_num_threads`.
+
+A policy's matmul rounds differently with 1 and with 2 threads (the reduction is split), and a chaotic
+simulator (the Bullet robots) grows that last-bit difference into a different trajectory within ~50 steps.
+Rollouts run inside :func:`one_thread`, so demonstrations, resampled states and evaluation returns are
+functions of their seeds, not of ``OMP_NUM_THREADS`` or the machine's core count.
 """
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ from typing import Iterator
 
 import torch
 
-__all__ = ["keep_num_threads"]
+__all__ = ["keep_num_threads", "one_thread"]
 
 
 @contextmanager
@@ -35,6 +40,33 @@ def keep_num_threads() -> Iterator[int]:
     """
     num_threads = torch.get_num_threads()
     try:
+        yield num_threads
+    finally:
+        if torch.get_num_threads() != num_threads:
+            torch.set_num_threads(num_threads)
+
+
+@contextmanager
+def one_thread() -> Iterator[int]:
+    """Runs the body with one torch intra-op thread and restores the caller's count on exit.
+
+    Yields the caller's thread count. Rollouts batch a few envs, so their policy calls are small and lose
+    nothing single-threaded; training keeps the caller's threads.
+
+    Examples:
+        >>> import torch
+        >>> from c2l_rl.envs.threads import one_thread
+        >>> torch.set_num_threads(2)
+        >>> with one_thread() as caller:
+        ...     (caller, torch.get_num_threads())
+        (2, 1)
+        >>> torch.get_num_threads()
+        2
+    """
+    num_threads = torch.get_num_threads()
+    try:
+        if num_threads != 1:
+            torch.set_num_threads(1)
         yield num_threads
     finally:
         if torch.get_num_threads() != num_threads:

@@ -105,6 +105,25 @@ def test_collection_is_deterministic_for_a_seed(num_envs):
     assert not torch.equal(a["observation"][:, 0], c["observation"][:, 0])
 
 
+def test_gym_collection_does_not_depend_on_the_thread_count():
+    # five copies: a batch whose matmul rounds differently with 1 and 2 threads (a batch of 2 does not)
+    pytest.importorskip("Box2D")
+    from c2l_rl.experts import load_expert
+
+    def run(threads):
+        torch.set_num_threads(threads)
+        return collect_demonstrations("LunarLanderContinuous", load_expert("LunarLanderContinuous"), 5,
+                                      max_steps=150, seed=4, num_envs=5, confounding=dict(duration=2, scale=0.1))
+
+    caller = torch.get_num_threads()
+    try:
+        one, two = run(1), run(2)
+        assert torch.get_num_threads() == 2  # the caller's count is restored
+    finally:
+        torch.set_num_threads(caller)
+    assert torch.equal(one["observation"], two["observation"]) and torch.equal(one["action"], two["action"])
+
+
 def natural(max_steps=200):  # the composition a TorchRL user writes first (TorchRL merges the Composes)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
