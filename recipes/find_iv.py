@@ -5,7 +5,8 @@ Usage (a Hydra app; config ``recipes/config/find_iv.yaml``)::
     python recipes/find_iv.py                                  # fresh confounded Linear data (d = 3)
     python recipes/find_iv.py duration=5 distribution=laplace
     python recipes/find_iv.py env=LunarLanderContinuous num_trajectories=30
-    python recipes/find_iv.py data=data/demos/LunarLanderContinuous_d3_normal_n20_s0 instrument=state
+    python recipes/find_iv.py env=LunarLanderContinuous data=data/demos/LunarLanderContinuous_d3_normal_n20_s0 \
+        instrument=state                                       # a saved dataset: name its env
     python recipes/find_iv.py plot=false                       # table only
 
 Prints the per-lag table of ``c2l_rl.find_valid_iv`` and writes a PNG of p-value against lag (log
@@ -63,6 +64,7 @@ def run(cfg: dict):
     utils.quiet_library_logs()
     start = time.perf_counter()
     if cfg["data"]:
+        utils.dataset_metadata(cfg["data"], cfg["env"])  # the env group sets Stage I's regression
         data = load_demonstrations(cfg["data"])
         title = f"{cfg['data']}"
     else:

@@ -21,7 +21,6 @@ import torch
 from c2l_rl import (
     evaluate_policy,
     format_summary,
-    load_demonstration_metadata,
     load_demonstrations,
     load_expert,
     summarize_demonstrations,
@@ -42,10 +41,7 @@ def load_or_collect(cfg: dict):
     evaluation uses the demonstrations' own confounder.
     """
     if cfg["data"] is not None:
-        meta = load_demonstration_metadata(cfg["data"])
-        if meta.get("env", cfg["env"]) != cfg["env"]:
-            raise ValueError(f"The dataset {cfg['data']} holds {meta['env']} demonstrations, but env={cfg['env']}; "
-                             f"pass env={meta['env']}.")
+        meta = utils.dataset_metadata(cfg["data"], cfg["env"])
         cfg["env_kwargs"] = meta.get("env_kwargs", cfg["env_kwargs"]) or {}
         for key in ("duration", "distribution", "scale"):
             cfg[key] = meta.get("confounding", {}).get(key, cfg[key])

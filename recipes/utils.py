@@ -39,7 +39,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 
 import c2l_rl
-from c2l_rl import collect_demonstrations, find_valid_iv, load_expert, make_env
+from c2l_rl import collect_demonstrations, find_valid_iv, load_demonstration_metadata, load_expert, make_env
 from c2l_rl._io import torch_save_atomic, write_json_atomic
 from c2l_rl.envs.gym import ensure_registered
 from c2l_rl.envs.registry import env_info
@@ -261,6 +261,21 @@ class _EnvFactory:
 
 
 # ----------------------------------------------------------------------------- Stage I
+def dataset_metadata(path, env: str) -> dict:
+    """The metadata of a saved dataset, checked to hold ``env``'s demonstrations.
+
+    The env config group sets Stage I's and Stage II's settings (e.g. Linear's ``regression: linear``), so a
+    dataset read under another env's group would run with that env's settings.
+    The env is read from ``metadata["env"]`` (``recipes/collect_demos.py``) or
+    ``metadata["dataset_spec"]["env"]`` (the sweeps' datasets); a dataset that records neither is accepted.
+    """
+    meta = load_demonstration_metadata(path)
+    recorded = meta.get("env", (meta.get("dataset_spec") or {}).get("env"))
+    if recorded is not None and recorded != env:
+        raise ValueError(f"The dataset {path} holds {recorded} demonstrations, but env={env}; pass env={recorded}.")
+    return meta
+
+
 def run_stage1(data, cfg: Mapping, *, seed: int):
     """:func:`c2l_rl.find_valid_iv` with the config's ``max_lag`` and ``alpha``.
 

@@ -133,7 +133,7 @@ def save_demonstrations(
     tag = uuid.uuid4().hex[:12]
     staging = path.with_name(f".{path.name}.writing-{tag}")
     try:
-        data.memmap(staging)
+        data.memmap(staging, copy_existing=True)  # a loaded (memory-mapped) dataset saved elsewhere
         write_json_atomic(staging / METADATA_FILE, record, indent=2)
         if path.exists():
             retired = path.with_name(f".{path.name}.replaced-{tag}")

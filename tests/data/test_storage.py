@@ -48,6 +48,8 @@ def test_memmap_round_trip_is_exact(data, tmp_path):
     assert "torchrl" in record["versions"] and "action" in record["keys"]
     assert json.loads((path / METADATA_FILE).read_text()) == record
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos"]  # no staging directory is left
+    # a loaded (memory-mapped) dataset saves elsewhere as it is
+    assert_identical(load_demonstrations(save_demonstrations(loaded, tmp_path / "copy")), loaded)
 
 
 def test_overwrite_and_refusals(data, tmp_path):

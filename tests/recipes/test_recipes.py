@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from c2l_rl import load_demonstration_metadata
-from recipes import c2l, collect_demos, imitate, train_expert, utils
+from c2l_rl import load_demonstration_metadata, load_demonstrations, save_demonstrations
+from recipes import c2l, collect_demos, find_iv, imitate, train_expert, utils
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -154,6 +154,13 @@ def test_collect_demos_then_imitate_on_the_saved_dataset(compose_config, tmp_pat
     assert set(torch.load(tmp_path / "pi.pt")) == {"module.weight", "module.bias"}
     with pytest.raises(ValueError, match="exists; pass overwrite=true"):
         collect_demos.run(compose_config("collect_demos", f"out={out}"))
+    # the env group sets Stage I's regression, so a dataset read under another env's group is refused
+    with pytest.raises(ValueError, match="holds Linear demonstrations, but env=LunarLanderContinuous; pass env=Linear"):
+        find_iv.run(compose_config("find_iv", "env=LunarLanderContinuous", f"data={out}", "plot=false"))
+    sweep_layout = save_demonstrations(load_demonstrations(out), tmp_path / "sweep_demos",
+                                       metadata={"dataset_spec": {"env": "Linear"}})
+    with pytest.raises(ValueError, match="holds Linear demonstrations"):
+        utils.dataset_metadata(sweep_layout, "AntBullet")
 
 
 def test_train_expert_checkpoints_and_resumes_its_logs(compose_config, tmp_path):
