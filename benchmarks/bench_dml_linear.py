@@ -43,6 +43,7 @@ import torch
 
 from c2l_rl import collect_demonstrations, load_expert, make_env
 from c2l_rl.aggregate import mean_std, paired_difference
+from c2l_rl.provenance import BENCHMARK_CODE, code_version
 from c2l_rl.training.dml import train_dml_il
 from c2l_rl.training.methods import linear_gain_error, train_policy
 
@@ -95,6 +96,7 @@ def run_system(system: int, args) -> list[dict]:
             "system_seed": system, "data_seed": data_seed, "train_seed": args.seed, "method": method,
             "gain_error": linear_gain_error(actor, gain), "seconds": round(time.perf_counter() - start, 2),
             "lag": lag, "num_trajectories": n, "max_steps": horizon, "confounding": confounding, **extra,
+            "code": code_version(BENCHMARK_CODE),
         })
     return rows
 

@@ -60,6 +60,7 @@ from c2l_rl import load_demonstrations, save_demonstrations
 from c2l_rl._io import torch_save_atomic
 from c2l_rl.objectives.minimax import MinimaxIVLoss
 from c2l_rl.optim.optimistic import OptimisticAdam
+from c2l_rl.provenance import BENCHMARK_CODE, code_version
 from c2l_rl.training.convergence import ConvergenceMonitor, MomentViolation
 from c2l_rl.training.instruments import annotate_instrument
 from c2l_rl.training.loop import make_buffer, train_loss, valid_steps
@@ -300,7 +301,7 @@ def diagnose(env_name: str) -> None:
     for player in ("c2l_star", "bc"):
         if (env_name, player) in done:
             continue
-        row = run(env_name, schedule, train, heldout, bc_state, player=player)
+        row = dict(run(env_name, schedule, train, heldout, bc_state, player=player), code=code_version(BENCHMARK_CODE))
         rows.append(row)
         with DIAGNOSIS_ROWS.open("a") as fh:
             fh.write(json.dumps(row) + "\n")
@@ -344,6 +345,7 @@ def main() -> int:
             for schedule, steps in [*todo, *extra]:
                 row = run(env_name, schedule, train, heldout, bc_state, steps=steps,
                           variant=args.variant if (schedule, steps) in extra else None)
+                row["code"] = code_version(BENCHMARK_CODE)
                 ROWS.parent.mkdir(parents=True, exist_ok=True)
                 with ROWS.open("a") as fh:
                     fh.write(json.dumps(row) + "\n")

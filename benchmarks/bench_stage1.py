@@ -70,9 +70,11 @@ def _one_thread():
 
 
 def _append(path: Path, row: dict) -> None:
+    from c2l_rl.provenance import BENCHMARK_CODE, code_version
+
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
+        f.write(json.dumps({**row, "code": code_version(BENCHMARK_CODE)}) + "\n")
 
 
 def _rows(path: Path) -> list[dict]:

@@ -17,14 +17,12 @@ Examples:
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import importlib.util
 import json
 import logging
 import math
 import resource
-import subprocess
 import sys
 import warnings
 from collections.abc import Callable, Mapping
@@ -39,7 +37,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 
 import c2l_rl
-from c2l_rl import collect_demonstrations, find_valid_iv, load_demonstration_metadata, load_expert, make_env
+from c2l_rl import (
+    collect_demonstrations,
+    find_valid_iv,
+    load_demonstration_metadata,
+    load_expert,
+    make_env,
+    provenance,
+)
 from c2l_rl._io import torch_save_atomic, write_json_atomic
 from c2l_rl.envs.gym import ensure_registered
 from c2l_rl.envs.registry import env_info
@@ -55,24 +60,13 @@ CONFIG_DIR = RECIPES_DIR / "config"
 CODE_PATHS = ("c2l_rl", "recipes", "pyproject.toml")
 
 
-@functools.cache
 def code_version() -> str:
-    """``c2l_rl <version> @ <git describe>``, with ``+dirty`` when the code has uncommitted changes.
+    """``c2l_rl <version> @ <git describe>``, with ``+dirty`` when :data:`CODE_PATHS` hold uncommitted changes.
 
-    Only :data:`CODE_PATHS` count (tracked changes and untracked files there): the rows a sweep writes
-    into the checkout do not make the code dirty. Without git (or outside a checkout) the version alone.
-    Computed once per process.
+    Only :data:`CODE_PATHS` count: the rows a sweep writes into the checkout do not make the code dirty
+    (:func:`c2l_rl.provenance.code_version`).
     """
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO_DIR, capture_output=True, text=True,
-                              timeout=30, check=True).stdout.strip()
-
-    try:
-        describe = git("describe", "--always", "--tags")
-        dirty = git("status", "--porcelain", "--", *CODE_PATHS)
-    except (OSError, subprocess.SubprocessError):
-        return f"c2l_rl {c2l_rl.__version__}"
-    return f"c2l_rl {c2l_rl.__version__} @ {describe}{'+dirty' if dirty else ''}"
+    return provenance.code_version(CODE_PATHS)
 
 
 def peak_memory_mb() -> float:

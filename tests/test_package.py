@@ -17,7 +17,7 @@ ROOT = PACKAGE.parent
 
 #: Layer of each top-level module or subpackage: a module may import only from its own layer or below.
 LAYERS: dict[str, int] = {
-    "validation": 0, "_io": 0, "_version": 0,
+    "validation": 0, "_io": 0, "_version": 0, "provenance": 0,
     "noise": 1, "aggregate": 1, "episodes": 1,
     "stats": 2,
     "transforms": 3,
@@ -86,3 +86,12 @@ def test_no_module_imports_from_a_layer_above_it():
             if target != top and LAYERS[target] > LAYERS[top]:
                 offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} ({top} -> {name})")
     assert not offenders, "imports from a higher layer:\n" + "\n".join(offenders)
+
+
+def test_code_version_names_the_package_and_refuses_bad_paths():
+    from c2l_rl.provenance import code_version
+
+    assert code_version(("c2l_rl",)).startswith(f"c2l_rl {c2l_rl.__version__}")
+    for bad in ((), ["c2l_rl"], ("",)):
+        with pytest.raises(ValueError, match="non-empty tuple of git pathspecs"):
+            code_version(bad)
