@@ -31,7 +31,6 @@ def _git(*args: str) -> str:
                           check=True).stdout.strip()
 
 
-@functools.cache
 def code_version(paths: tuple[str, ...] = ("c2l_rl", "pyproject.toml")) -> str:
     """``c2l_rl <version> @ <git describe>``, with ``+dirty`` when ``paths`` hold uncommitted changes.
 
@@ -52,6 +51,11 @@ def code_version(paths: tuple[str, ...] = ("c2l_rl", "pyproject.toml")) -> str:
     """
     if not isinstance(paths, tuple) or not paths or not all(isinstance(p, str) and p for p in paths):
         raise ValueError(f"paths must be a non-empty tuple of git pathspecs, got {paths!r}.")
+    return _code_version(paths)
+
+
+@functools.cache
+def _code_version(paths: tuple[str, ...]) -> str:
     base = f"c2l_rl {__version__}"
     if not (SOURCE_DIR / "pyproject.toml").exists():
         return base
