@@ -232,6 +232,18 @@ def component_size_lines(rows: list[dict], ns, envs) -> list[str]:
     return lines + [""]
 
 
+def size_block(rows: list[dict]) -> str:
+    """The size-by-component table at N = 10 and 50: RESULTS.md's block ``size by component test (N = 10 and 50)``."""
+    envs = [e for e in GYM_ENVS if any(row["env"] == e for row in rows)]
+    return "\n".join(line for line in component_size_lines(rows, [10, 50], envs) if line.startswith("|")) + "\n"
+
+
+#: The RESULTS.md blocks this script generates (``<!-- BEGIN bench_stage1: <name> -->``): name -> builder
+#: from the rows of ``stage1_gym.jsonl``. ``tests/test_results_md.py`` rebuilds them from the committed rows.
+RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block}
+BLOCK_SOURCE = "bench_stage1"
+
+
 def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
     rows = _rows(path or RESULTS / "stage1_gym.jsonl")
     if not rows:
@@ -407,6 +419,7 @@ def main(argv=None):
     parser.add_argument("--datasets", type=int, default=20)
     parser.add_argument("--regressions", nargs="+", default=["auto"])
     parser.add_argument("--out", help="report: also write the tables to this Markdown file")
+    parser.add_argument("--results-md", help="report: rebuild this file's bench_stage1 blocks (RESULTS.md)")
     parser.add_argument("--kinds", nargs="+", default=["size", "accuracy"], choices=("size", "accuracy"),
                         help="gym: which kinds of dataset to collect (size: duration 1; accuracy: d = 2..7)")
     args = parser.parse_args(argv)
@@ -433,6 +446,13 @@ def main(argv=None):
                       + ". The setup and the seeds are in this script's docstring.\n\n")
             Path(args.out).write_text(header + "\n".join(part for part in parts if part) + "\n")
             print(f"wrote {args.out}")
+        if args.results_md:
+            from c2l_rl._markdown import splice_block
+
+            rows = _rows(RESULTS / "stage1_gym.jsonl")
+            for name, build in RESULTS_MD_BLOCKS.items():
+                splice_block(Path(args.results_md), name, build(rows), source=BLOCK_SOURCE)
+            print(f"rebuilt the {BLOCK_SOURCE} blocks of {args.results_md}")
 
 
 if __name__ == "__main__":

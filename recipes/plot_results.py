@@ -42,6 +42,7 @@ from pathlib import Path
 import hydra
 import matplotlib
 
+from c2l_rl import _markdown
 from c2l_rl.aggregate import PairedDifference, paired_difference
 from c2l_rl.aggregate import mean_std as _mean_std
 
@@ -721,35 +722,27 @@ def block_markdown(results: Path, options: dict, *, include_dirty: bool = False)
     return tables_markdown(iv, policy, profile=options["profile"], mse_key=options["mse_key"])
 
 
+#: The ``source`` of the blocks this script generates (``<!-- BEGIN plot_results: ... -->``).
+BLOCK_SOURCE = "plot_results"
+
+
 def block_markers(name: str) -> tuple[str, str]:
     """The HTML comments that delimit a generated block ``name`` in a Markdown file."""
-    if not name or "-->" in name or "\n" in name:
-        raise ValueError(f"a block name must be a non-empty single line without '-->', got {name!r}.")
-    return f"<!-- BEGIN plot_results: {name} -->", f"<!-- END plot_results: {name} -->"
+    return _markdown.block_markers(name, source=BLOCK_SOURCE)
 
 
 def read_block(path: Path, name: str) -> str:
     """The text between the markers of block ``name`` in ``path`` (see :func:`splice_block`)."""
-    text = Path(path).read_text()
-    begin, end = block_markers(name)
-    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
-        raise ValueError(f"{path} must hold exactly one '{begin}' followed by one '{end}'.")
-    return text[text.index(begin) + len(begin):text.index(end)].strip("\n") + "\n"
+    return _markdown.read_block(path, name, source=BLOCK_SOURCE)
 
 
 def splice_block(path: Path, name: str, content: str) -> None:
     """Replaces the generated block ``name`` of the Markdown file ``path`` with ``content``.
 
-    The block is delimited by :func:`block_markers`; the rest of the file is kept as it is, so hand-written
-    prose and generated tables can sit side by side, and ``tests/test_results_md.py`` can check that the
-    committed tables are what the committed rows give.
+    The rest of the file is kept as it is, so hand-written prose and generated tables can sit side by side, and
+    ``tests/test_results_md.py`` can check that the committed tables are what the committed rows give.
     """
-    read_block(path, name)  # validates the markers
-    text = Path(path).read_text()
-    begin, end = block_markers(name)
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    Path(path).write_text(f"{head}{begin}\n{content.strip(chr(10))}\n{end}{tail}")
+    _markdown.splice_block(path, name, content, source=BLOCK_SOURCE)
 
 
 def run(cfg: dict) -> list[Path]:

@@ -17,7 +17,7 @@ ROOT = PACKAGE.parent
 
 #: Layer of each top-level module or subpackage: a module may import only from its own layer or below.
 LAYERS: dict[str, int] = {
-    "validation": 0, "_io": 0, "_version": 0, "provenance": 0,
+    "validation": 0, "_io": 0, "_markdown": 0, "_version": 0, "provenance": 0,
     "noise": 1, "aggregate": 1, "episodes": 1,
     "stats": 2,
     "transforms": 3,

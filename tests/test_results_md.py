@@ -1,8 +1,9 @@
-"""RESULTS.md's generated blocks are what ``recipes/plot_results.py`` makes of the committed rows.
+"""RESULTS.md's generated blocks are what their scripts make of the committed rows.
 
 Each block ``<!-- BEGIN plot_results: profile=... envs=... mse_key=... -->`` ... ``END`` is rebuilt from
-``outputs/sweeps`` (rows from uncommitted code left out) and compared character for character, so a
-number in a generated table cannot drift from the rows it came from.
+``outputs/sweeps`` (rows from uncommitted code left out), and each ``<!-- BEGIN bench_stage1: ... -->`` block
+from ``benchmarks/results/stage1_gym.jsonl``; both are compared character for character, so a number in a
+generated table cannot drift from the rows it came from.
 """
 from __future__ import annotations
 
@@ -11,11 +12,14 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks import bench_stage1
+from c2l_rl._markdown import read_block
 from recipes import plot_results
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS_MD = ROOT / "RESULTS.md"
 BLOCKS = re.findall(r"<!-- BEGIN plot_results: (.+?) -->", RESULTS_MD.read_text())
+BENCH_BLOCKS = re.findall(rf"<!-- BEGIN {bench_stage1.BLOCK_SOURCE}: (.+?) -->", RESULTS_MD.read_text())
 
 
 def test_results_md_has_generated_blocks():
@@ -31,6 +35,14 @@ def test_generated_block_matches_the_committed_rows(name):
         f"RESULTS.md block {name!r} is stale: run python recipes/plot_results.py profile={options['profile']} "
         f"results_md=RESULTS.md" + (f" envs=[{','.join(options['envs'])}]" if options["envs"] else "")
         + (f" compare={options['compare']}" if options["compare"] else ""))
+
+
+@pytest.mark.parametrize("name", BENCH_BLOCKS)
+def test_benchmark_block_matches_the_committed_rows(name):
+    build = bench_stage1.RESULTS_MD_BLOCKS[name]
+    rows = bench_stage1._rows(bench_stage1.RESULTS / "stage1_gym.jsonl")
+    assert read_block(RESULTS_MD, name, source=bench_stage1.BLOCK_SOURCE) == build(rows), (
+        f"RESULTS.md block {name!r} is stale: run python benchmarks/bench_stage1.py report --results-md RESULTS.md")
 
 
 def test_splice_block_replaces_only_the_block(tmp_path):
