@@ -120,6 +120,21 @@ def test_a_shared_expert_reference_gives_the_same_numbers_on_a_gym_env():
     assert shared.mse_clean > 0 and shared.mse_confounded > 0
 
 
+def test_gym_evaluation_does_not_depend_on_the_thread_count():
+    # five episodes play as one batch of five, whose matmul rounds differently with 1 and 2 threads
+    expert = load_expert("LunarLanderContinuous")
+    setting = dict(expert=expert, episodes=5, seed=11, max_steps=120, confounding=CONFOUNDING)
+    caller = torch.get_num_threads()
+    try:
+        results = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            results.append(evaluate_policy(expert, "LunarLanderContinuous", **setting).as_dict())
+    finally:
+        torch.set_num_threads(caller)
+    assert results[0] == results[1]
+
+
 def test_a_reference_for_another_setting_is_refused():
     expert = load_expert("Linear")
     ref = c2l_rl.evaluation.expert_reference("Linear", expert=expert, episodes=2, seed=0, max_steps=20)
