@@ -238,9 +238,36 @@ def size_block(rows: list[dict]) -> str:
     return "\n".join(line for line in component_size_lines(rows, [10, 50], envs) if line.startswith("|")) + "\n"
 
 
+def accuracy_block(rows: list[dict], n: int = N_FULL) -> str:
+    """Exact answers at ``N = n`` per env, distribution and d: RESULTS.md's block ``accuracy at N = 50``.
+
+    A cell is ``exact/datasets (valid)``: answers ``d - 1``, datasets, answers ``>= d - 1``.
+
+    >>> row = dict(kind="accuracy", env="AntBullet", d=3, distribution="laplace", runs=[dict(N=50, lag=2, p=[0.0, 0.5])])
+    >>> accuracy_block([row]).splitlines()[2]
+    '| AntBullet | laplace | 1/1 (1) |'
+    """
+    acc = [row for row in rows if row["kind"] == "accuracy"]
+    durations = [d for d in DURATIONS if any(row["d"] == d for row in acc)]
+    lines = ["| env | distribution | " + " | ".join(f"d = {d}" for d in durations) + " |",
+             "|---|---|" + "---|" * len(durations)]
+    for env in GYM_ENVS:
+        for dist in ACCURACY_DISTRIBUTIONS:
+            cells = []
+            for d in durations:
+                lags = [r["lag"] for row in acc if (row["env"], row["d"], row["distribution"]) == (env, d, dist)
+                        for r in row["runs"] if r["N"] == n and "p" in r]
+                exact = sum(lag == d - 1 for lag in lags)
+                valid = sum(lag is not None and lag >= d - 1 for lag in lags)
+                cells.append(f"{exact}/{len(lags)} ({valid})" if lags else "–")
+            if any(c != "–" for c in cells):
+                lines.append(f"| {env} | {dist} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 #: The RESULTS.md blocks this script generates (``<!-- BEGIN bench_stage1: <name> -->``): name -> builder
 #: from the rows of ``stage1_gym.jsonl``. ``tests/test_results_md.py`` rebuilds them from the committed rows.
-RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block}
+RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block, "accuracy at N = 50": accuracy_block}
 BLOCK_SOURCE = "bench_stage1"
 
 
