@@ -292,9 +292,16 @@ class _Search:
 _ALL_REJECTED = (
     "find_valid_iv: every lag 1..{max_lag} was rejected at alpha={alpha:g}; returning lag=None. Either the "
     "confounding persists longer than max_lag (raise it), or the residual depends on the state whatever the lag: "
-    "a misspecified linear l (use regression='mlp'), or noise that is not additive on the recorded action "
+    "{misfit}, or noise that is not additive on the recorded action "
     "(the criterion assumes a_t = pi(s_t) + noise; record the commanded action, not the clipped one)."
 )
+#: What the all-rejected warning says about ``l`` for each regression.
+_MISFIT = {
+    "linear": "a linear l that cannot fit the expert (use regression='kernel')",
+    "kernel": "an l whose error the test can see (nearly deterministic dynamics leave the instrument no direction "
+              "the state cannot predict; try regression='mlp' or more trajectories)",
+}
+_MISFIT["mlp"] = _MISFIT["kernel"]
 
 
 def find_valid_iv(
@@ -390,5 +397,5 @@ def find_valid_iv(
     result = IVSearchResult(lag=lag, alpha=alpha, tests=tests, regression=name, instrument=instrument, test=test,
                             block_length=block_length, details=details)
     if lag is None:
-        warnings.warn(_ALL_REJECTED.format(max_lag=max_lag, alpha=alpha), stacklevel=2)
+        warnings.warn(_ALL_REJECTED.format(max_lag=max_lag, alpha=alpha, misfit=_MISFIT[name]), stacklevel=2)
     return result

@@ -65,7 +65,8 @@ def _smooth_nonlinear_policy():
 
 def test_misspecified_linear_l_rejects_every_lag_and_the_default_recovers():
     data = linear_tcn(20, 1000, 3, "laplace", seed=7, policy=_smooth_nonlinear_policy())
-    with pytest.warns(UserWarning, match="every lag 1..4 was rejected"):
+    misfit = r"a linear l that cannot fit the expert \(use regression='kernel'\)"
+    with pytest.warns(UserWarning, match=r"every lag 1..4 was rejected.*" + misfit):
         linear = find_valid_iv(data, max_lag=4, regression="linear", seed=0)
     assert linear.lag is None
     default = find_valid_iv(data, max_lag=4, seed=0)
