@@ -38,17 +38,21 @@ def read_block(path: Path, name: str, *, source: str) -> str:
         ValueError: unless ``path`` holds exactly one begin marker followed by one end marker.
     """
     text = Path(path).read_text()
+    begin, end = _checked_markers(text, path, name, source)
+    return text[text.index(begin) + len(begin):text.index(end)].strip("\n") + "\n"
+
+
+def _checked_markers(text: str, path: Path, name: str, source: str) -> tuple[str, str]:
     begin, end = block_markers(name, source=source)
     if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
         raise ValueError(f"{path} must hold exactly one '{begin}' followed by one '{end}'.")
-    return text[text.index(begin) + len(begin):text.index(end)].strip("\n") + "\n"
+    return begin, end
 
 
 def splice_block(path: Path, name: str, content: str, *, source: str) -> None:
     """Replaces the block ``name`` of the Markdown file ``path`` with ``content``, keeping the rest of the file."""
-    read_block(path, name, source=source)  # validates the markers
     text = Path(path).read_text()
-    begin, end = block_markers(name, source=source)
+    begin, end = _checked_markers(text, path, name, source)
     head, rest = text.split(begin, 1)
     _, tail = rest.split(end, 1)
     Path(path).write_text(f"{head}{begin}\n{content.strip(chr(10))}\n{end}{tail}")

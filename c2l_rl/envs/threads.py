@@ -63,11 +63,7 @@ def one_thread() -> Iterator[int]:
         >>> torch.get_num_threads()
         2
     """
-    num_threads = torch.get_num_threads()
-    try:
-        if num_threads != 1:
+    with keep_num_threads() as caller:
+        if caller != 1:
             torch.set_num_threads(1)
-        yield num_threads
-    finally:
-        if torch.get_num_threads() != num_threads:
-            torch.set_num_threads(num_threads)
+        yield caller

@@ -295,13 +295,11 @@ _ALL_REJECTED = (
     "{misfit}, or noise that is not additive on the recorded action "
     "(the criterion assumes a_t = pi(s_t) + noise; record the commanded action, not the clipped one)."
 )
+_NONLINEAR_MISFIT = ("an l whose error the test can see (nearly deterministic dynamics leave the instrument no "
+                     "direction the state cannot predict; try regression='mlp' or more trajectories)")
 #: What the all-rejected warning says about ``l`` for each regression.
-_MISFIT = {
-    "linear": "a linear l that cannot fit the expert (use regression='kernel')",
-    "kernel": "an l whose error the test can see (nearly deterministic dynamics leave the instrument no direction "
-              "the state cannot predict; try regression='mlp' or more trajectories)",
-}
-_MISFIT["mlp"] = _MISFIT["kernel"]
+_MISFIT = {"linear": "a linear l that cannot fit the expert (use regression='kernel')",
+           "kernel": _NONLINEAR_MISFIT, "mlp": _NONLINEAR_MISFIT}
 
 
 def find_valid_iv(
