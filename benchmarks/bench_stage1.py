@@ -17,6 +17,8 @@ Modes (all seeded, one thread, resumable: every finished dataset appends one JSO
   ``max_lag = 8``, the default level and options. A row holds every lag's p-value, so the tables give the
   rejection rate at valid lags (size), the exact-lag rate (accuracy) and its curve against ``N``.
   Datasets are cached under ``outputs/stage1_bench/`` (gitignored), keyed by env, d, distribution, seed.
+* ``placebo``: the placebo check of ``find_valid_iv`` (lags 9, 10) on the cached datasets of the earlier
+  size / accuracy rows: one ``kind="placebo"`` row per dataset, the earlier rows untouched.
 * ``linear``: issue 4's grid on the Linear env (LQR expert, ``d = 2..7`` x 7 non-Gaussian confounders,
   20 trajectories x 1000 steps, numpy re-simulation of the env's dynamics), exact-lag rate per cell.
 * ``cost``: wall and CPU seconds of ``find_valid_iv`` (w = 8) on HalfCheetah data for N = 10, 30, 50,
@@ -27,6 +29,7 @@ Usage::
 
     nohup nice -n 5 python benchmarks/bench_stage1.py gym --rounds 40 > outputs/stage1_bench/gym.log 2>&1 &
     python benchmarks/bench_stage1.py gym --kinds size --rounds 14   # 42 duration-1 datasets per env
+    python benchmarks/bench_stage1.py placebo --kinds size      # the placebo check on those datasets
     python benchmarks/bench_stage1.py report
     python benchmarks/bench_stage1.py linear --datasets 20
     python benchmarks/bench_stage1.py cost
@@ -84,13 +87,17 @@ def _rows(path: Path) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------------------------- data
+def _dataset_path(env: str, duration: int, distribution: str, seed: int, *, num_trajectories: int = N_FULL) -> Path:
+    return CACHE / f"{env}_d{duration}_{distribution}_s{ENV_SCALE[env]}_N{num_trajectories}_seed{seed}.pt"
+
+
 def gym_dataset(env: str, duration: int, distribution: str, seed: int, *, num_trajectories: int = N_FULL):
     """A cached ``[N, T]`` demonstration TensorDict (only the keys Stage I and the checks read)."""
     from tensordict import TensorDict
 
     from c2l_rl import collect_demonstrations, load_expert
 
-    path = CACHE / f"{env}_d{duration}_{distribution}_s{ENV_SCALE[env]}_N{num_trajectories}_seed{seed}.pt"
+    path = _dataset_path(env, duration, distribution, seed, num_trajectories=num_trajectories)
     if path.exists():
         stored = torch.load(path)
         return TensorDict(stored, batch_size=stored["observation"].shape[:2]), 0.0
@@ -129,6 +136,7 @@ def _stage1_row(data, *, n_list, seed, regression="auto", instrument="state_acti
             p_linear=[(t.outcome("linear moment").p_value if t.outcome("linear moment") else math.nan)
                       for t in result.tests],
             p_hsic=[t.hsic_p_value for t in result.tests], pairs=result.num_pairs[0],
+            p_placebo=[t.p_value for t in result.placebo], calibrated=result.calibrated,
             seconds=round(time.time() - t0, 2), cpu_seconds=round(time.process_time() - c0, 2),
         ))
     return out
@@ -170,6 +178,32 @@ def run_gym(args):
         print(f"{kind:8s} {env:22s} d={d} {dist:8s} seed={seed}: "
               + "  ".join(f"N={r['N']} lag={r['lag']} ({r['seconds']:.0f}s)" for r in runs), flush=True)
     report_gym()
+
+
+def run_placebo(args):
+    """The placebo check on the datasets of earlier size / accuracy rows (their cached collections).
+
+    Stage I runs again on each dataset at the row's ``N`` and a ``kind="placebo"`` row records every
+    p-value with the placebo lags' (``p_placebo``) and the verdict; the earlier rows stay as they are, and
+    the report compares their moment p-values with the new run's (the rerun must reproduce them).
+    """
+    _one_thread()
+    path = RESULTS / "stage1_gym.jsonl"
+    rows = _rows(path)
+    done = {(r["of"], r["env"], r["d"], r["distribution"], r["seed"]) for r in rows if r["kind"] == "placebo"}
+    for row in rows:
+        key = (row["kind"], row["env"], row["d"], row["distribution"], row["seed"])
+        if row["kind"] not in args.kinds or row["env"] not in args.envs or key in done:
+            continue
+        if not _dataset_path(row["env"], row["d"], row["distribution"], row["seed"]).exists():
+            print(f"placebo: no cached dataset for {key}, skipped", flush=True)
+            continue
+        data, _ = gym_dataset(row["env"], row["d"], row["distribution"], row["seed"])
+        runs = _stage1_row(data, n_list=[r["N"] for r in row["runs"] if "p" in r], seed=row["seed"])
+        _append(path, dict(kind="placebo", of=row["kind"], env=row["env"], d=row["d"],
+                           distribution=row["distribution"], seed=row["seed"], scale=row["scale"], runs=runs))
+        print(f"placebo {row['kind']:8s} {row['env']:22s} d={row['d']} {row['distribution']:8s} seed={row['seed']}: "
+              + "  ".join(f"N={r['N']} calibrated={r.get('calibrated')}" for r in runs), flush=True)
 
 
 # --------------------------------------------------------------------------------------------- report
@@ -265,9 +299,56 @@ def accuracy_block(rows: list[dict], n: int = N_FULL) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _same(a: list[float], b: list[float]) -> bool:
+    return len(a) == len(b) and all((x != x and y != y) or math.isclose(x, y, rel_tol=1e-6, abs_tol=1e-300)
+                                    for x, y in zip(a, b))
+
+
+def placebo_block(rows: list[dict]) -> str:
+    """The placebo check on the duration-1 datasets: RESULTS.md's block ``placebo check (duration 1)``.
+
+    Per env and N: datasets checked; how many the check flags (``calibrated`` false); the same split by
+    whether the search rejected a (valid) lag 1..8 of the dataset; and how many reruns reproduce the
+    earlier row's moment p-values.
+
+    >>> size = dict(kind="size", env="AntBullet", d=1, distribution="normal", seed=1,
+    ...             runs=[dict(N=10, alpha=0.01, p=[0.001, 0.5], p_moment=[0.001, 0.5])])
+    >>> check = dict(kind="placebo", of="size", env="AntBullet", d=1, distribution="normal", seed=1,
+    ...              runs=[dict(N=10, alpha=0.01, p=[0.001, 0.5], p_moment=[0.001, 0.5], p_placebo=[0.2, 0.004],
+    ...                         calibrated=False)])
+    >>> placebo_block([size, check]).splitlines()[2]
+    '| AntBullet | 10 | 1 | 1/1 | 1/1 | 0/0 | 1/1 |'
+    """
+    earlier = {(r["env"], r["d"], r["distribution"], r["seed"]): r for r in rows if r["kind"] == "size"}
+    lines = ["| env | N | datasets | flagged | flagged, where a lag was rejected | flagged, where none was | "
+             "reruns reproduce the row |", "|---|---|---|---|---|---|---|"]
+    for env in GYM_ENVS:
+        for n in (10, 50):
+            pairs = []
+            for row in rows:
+                if row["kind"] != "placebo" or row["of"] != "size" or row["env"] != env:
+                    continue
+                old = earlier[(row["env"], row["d"], row["distribution"], row["seed"])]
+                run = next((r for r in row["runs"] if r["N"] == n and "p" in r), None)
+                before = next((r for r in old["runs"] if r["N"] == n and "p_moment" in r), None)
+                if run is not None and before is not None:
+                    pairs.append((run, before))
+            if not pairs:
+                continue
+            flagged = [run["calibrated"] is False for run, _ in pairs]
+            rejected = [any(p <= run["alpha"] for p in run["p"]) for run, _ in pairs]
+            hits = sum(f and r for f, r in zip(flagged, rejected))
+            quiet = sum(f and not r for f, r in zip(flagged, rejected))
+            same = sum(_same(run["p_moment"], before["p_moment"]) for run, before in pairs)
+            lines.append(f"| {env} | {n} | {len(pairs)} | {sum(flagged)}/{len(pairs)} | {hits}/{sum(rejected)} | "
+                         f"{quiet}/{len(pairs) - sum(rejected)} | {same}/{len(pairs)} |")
+    return "\n".join(lines) + "\n"
+
+
 #: The RESULTS.md blocks this script generates (``<!-- BEGIN bench_stage1: <name> -->``): name -> builder
 #: from the rows of ``stage1_gym.jsonl``. ``tests/test_results_md.py`` rebuilds them from the committed rows.
-RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block, "accuracy at N = 50": accuracy_block}
+RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block, "accuracy at N = 50": accuracy_block,
+                     "placebo check (duration 1)": placebo_block}
 BLOCK_SOURCE = "bench_stage1"
 
 
@@ -326,7 +407,12 @@ def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
         lines.append("")
     if alpha is None:
         lines += component_size_lines(rows, ns, envs)
-    secs = [(row["env"], r["N"], r["seconds"]) for row in rows for r in row["runs"] if "seconds" in r]
+        if any(row["kind"] == "placebo" for row in rows):
+            lines += ["### Placebo check (lags 9, 10) on the duration-1 datasets\n",
+                      "Per dataset, Stage I reruns with the placebo lags; flagged: their Bonferroni p-value is "
+                      "below the level (`IVSearchResult.calibrated` false).\n", placebo_block(rows)]
+    secs = [(row["env"], r["N"], r["seconds"]) for row in rows if row["kind"] != "placebo" for r in row["runs"]
+            if "seconds" in r]
     lines.append("### Stage I wall time per dataset (median seconds, shared 2-core machine)\n")
     lines.append("| env | " + " | ".join(f"N = {n}" for n in ns) + " |")
     lines.append("|---|" + "---|" * len(ns))
@@ -436,7 +522,7 @@ def run_cost(args):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("mode", nargs="?", default="gym", choices=("gym", "linear", "cost", "report"))
+    parser.add_argument("mode", nargs="?", default="gym", choices=("gym", "placebo", "linear", "cost", "report"))
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--size-per-round", type=int, default=3)
     parser.add_argument("--envs", nargs="+", default=list(GYM_ENVS))
@@ -448,11 +534,14 @@ def main(argv=None):
     parser.add_argument("--out", help="report: also write the tables to this Markdown file")
     parser.add_argument("--results-md", help="report: rebuild this file's bench_stage1 blocks (RESULTS.md)")
     parser.add_argument("--kinds", nargs="+", default=["size", "accuracy"], choices=("size", "accuracy"),
-                        help="gym: which kinds of dataset to collect (size: duration 1; accuracy: d = 2..7)")
+                        help="gym: which kinds of dataset to collect (size: duration 1; accuracy: d = 2..7); "
+                             "placebo: the earlier rows of which kinds to check")
     args = parser.parse_args(argv)
     if args.mode == "gym":
         args.distributions = args.distributions or list(ACCURACY_DISTRIBUTIONS)
         run_gym(args)
+    elif args.mode == "placebo":
+        run_placebo(args)
     elif args.mode == "linear":
         args.distributions = args.distributions or list(NON_GAUSSIAN)
         run_linear(args)

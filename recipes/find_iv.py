@@ -45,12 +45,17 @@ def plot_p_values(result, path: Path, title: str) -> None:
         values = [getattr(t, attr, math.nan) for t in getattr(result, "tests", ())]
         if values and not all(math.isnan(v) for v in values):
             ax.semilogy(result.lags, [max(v, floor) for v in values], ".:", alpha=0.7, label=name)
+    placebo = getattr(result, "placebo", ())
+    if placebo:
+        verdict = "passes" if result.calibrated else "rejects"
+        ax.semilogy([t.lag for t in placebo], [max(t.p_value, floor) for t in placebo], "s", color="tab:gray",
+                    label=f"placebo lags ({verdict})")
     ax.axhline(result.alpha, color="k", linestyle="--", label=f"alpha = {result.alpha:.2g}")
     if result.lag is not None:
         ax.axvline(result.lag, color="tab:green", alpha=0.4, label=f"instrument lag {result.lag}")
     ax.set_xlabel("lag k (candidate instrument s_{t-k})")
     ax.set_ylabel("p-value")
-    ax.set_xticks(result.lags)
+    ax.set_xticks(result.lags + [t.lag for t in placebo])
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()

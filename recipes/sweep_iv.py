@@ -81,6 +81,8 @@ def identify(cfg: dict) -> dict:
         "valid": lag is not None and lag >= d - 1,
         "p_values": result.p_values,
         "alpha": result.alpha,
+        "placebo_p_value": result.placebo_p_value,
+        "calibrated": result.calibrated,
         "num_pairs": result.num_pairs,
         "num_steps": int(subset.get(("collector", "mask")).sum()),
         "dataset_seed": seed,

@@ -105,7 +105,8 @@ def stage1_lag(cfg: dict, data, dataset_path: Path, seed: int) -> dict:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="find_valid_iv: ")  # recorded as lag=None
             result = utils.run_stage1(data, cfg, seed=seed)
-        return {"lag": result.lag, "p_values": result.p_values, "seconds": time.perf_counter() - start}
+        return {"lag": result.lag, "p_values": result.p_values, "calibrated": result.calibrated,
+                "placebo_p_value": result.placebo_p_value, "seconds": time.perf_counter() - start}
 
     return sweep_cells.cached(path, compute, save=lambda v, p: p.write_text(json.dumps(utils.json_safe(v))),
                               load=lambda p: json.loads(p.read_text()))
@@ -174,7 +175,8 @@ def learn_and_evaluate(cfg: dict) -> dict:
     elif lag_source(method) == "stage1":
         stage1 = stage1_lag(cfg, data, path, seed)
         lag = stage1["lag"]
-        row.update(stage1_lag=lag, stage1_p_values=stage1["p_values"], stage1_s=stage1["seconds"])
+        row.update(stage1_lag=lag, stage1_p_values=stage1["p_values"], stage1_calibrated=stage1["calibrated"],
+                   stage1_s=stage1["seconds"])
         if lag is None:
             log.warning("%s: Stage I rejected every lag 1..%d; no instrument for %s", spec.key, cfg["max_lag"], method)
             return {**row, "status": "no_instrument", "lag": None}

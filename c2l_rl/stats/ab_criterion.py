@@ -75,7 +75,7 @@ from c2l_rl.stats.results import IVSearchResult, LagTest, TestOutcome
 from c2l_rl.validation import check_int, check_probability, check_seed
 
 __all__ = [
-    "DEFAULT_ALPHA", "DEFAULT_FOLDS", "INSTRUMENTS", "REGRESSIONS", "TESTS", "IVSearchResult", "LagTest",
+    "DEFAULT_ALPHA", "DEFAULT_FOLDS", "DEFAULT_PLACEBO_LAGS", "INSTRUMENTS", "REGRESSIONS", "TESTS", "IVSearchResult", "LagTest",
     "default_alpha", "find_valid_iv",
 ]
 
@@ -87,6 +87,8 @@ INSTRUMENTS = ("state_action", "state")
 REGRESSIONS = ("auto", "mlp", "kernel", "linear")
 #: Accepted ``test`` values.
 TESTS = ("auto", "moment", "hsic", "combined")
+#: Placebo lags ``max_lag + 1 ..`` tested after the search (see :func:`find_valid_iv`).
+DEFAULT_PLACEBO_LAGS = 2
 #: Cross-fitting folds (by trajectory) of the nonlinear regression and of the instrument directions.
 DEFAULT_FOLDS = 2
 #: The default block length keeps at most this many blocks (the HSIC null costs O(blocks^2)).
@@ -295,8 +297,15 @@ _ALL_REJECTED = (
     "{misfit}, or noise that is not additive on the recorded action "
     "(the criterion assumes a_t = pi(s_t) + noise; record the commanded action, not the clipped one)."
 )
+_NOT_CALIBRATED = (
+    "find_valid_iv: the test rejects the placebo lags {lags} (Bonferroni p = {p:.3g} <= alpha = {alpha:g}), which "
+    "are valid instruments if the confounding lasts at most {longest} steps. Either it lasts longer (raise "
+    "max_lag), or the test's p-values are not calibrated on these data: {misfit}. Do not trust the answered "
+    "lag ({lag})."
+)
 _NONLINEAR_MISFIT = ("an l whose error the test can see (nearly deterministic dynamics leave the instrument no "
-                     "direction the state cannot predict; try regression='mlp' or more trajectories)")
+                     "direction the state cannot predict, so l's error leaks into every direction the test uses; "
+                     "regression='mlp' fits l more closely)")
 #: What the all-rejected warning says about ``l`` for each regression.
 _MISFIT = {"linear": "a linear l that cannot fit the expert (use regression='kernel')",
            "kernel": _NONLINEAR_MISFIT, "mlp": _NONLINEAR_MISFIT}
@@ -315,6 +324,7 @@ def find_valid_iv(
     block_length: int | None = None,
     folds: int = DEFAULT_FOLDS,
     num_directions: int = DEFAULT_NUM_DIRECTIONS,
+    placebo_lags: int = DEFAULT_PLACEBO_LAGS,
 ) -> IVSearchResult:
     """Finds the smallest valid instrument lag ``k`` in ``1..max_lag`` with the AB criterion.
 
@@ -344,10 +354,17 @@ def find_valid_iv(
         folds: cross-fitting folds by trajectory (nonlinear regression); needs at least that many
             trajectories.
         num_directions: instrument directions the moment test uses at most.
+        placebo_lags: how many lags past ``max_lag`` to test after the search, with the same test and
+            level: a self-check that needs no labels. They are valid instruments whenever the confounding
+            lasts at most ``max_lag + 1`` steps (the premise of searching ``1..max_lag``), so a
+            calibrated test rejects their Bonferroni combination with probability at most ``alpha``.
+            When it rejects, ``result.calibrated`` is ``False`` and a warning says the answer is not to be
+            trusted. Lags the episodes are too short for are left out (``result.placebo_note``); ``0``
+            skips the check.
 
     Returns:
         An :class:`~c2l_rl.stats.results.IVSearchResult`: ``.lag`` (``None`` with a warning when every
-        lag is rejected), ``.p_values``, ``.tests`` (per lag, every test with its statistic, df and
+        lag is rejected), ``.calibrated`` (the placebo check), ``.p_values``, ``.tests`` (per lag, every test with its statistic, df and
         p-value), ``.table()``.
 
     Raises:
@@ -370,6 +387,7 @@ def find_valid_iv(
         test = "combined" if name == "linear" else ("moment" if instrument == "state_action" else "hsic")
     folds = check_int("folds", folds, minimum=2)
     num_directions = check_int("num_directions", num_directions, minimum=1)
+    placebo_lags = check_int("placebo_lags", placebo_lags, minimum=0)
     if block_length is not None:
         block_length = check_int("block_length", block_length, minimum=1)
     table = episode_table(data, keys=keys)
@@ -391,9 +409,25 @@ def find_valid_iv(
                      block_length=block_length, folds=folds, num_directions=num_directions, seed=seed)
     tests = tuple(search.lag_test(k, alpha) for k in range(1, max_lag + 1))
     lag = next((t.lag for t in tests if not t.reject), None)
+    placebo, placebo_note = _placebo_tests(search, max_lag, placebo_lags, alpha)
     details = (("folds", folds if name != "linear" else 0), ("num_directions", num_directions))
     result = IVSearchResult(lag=lag, alpha=alpha, tests=tests, regression=name, instrument=instrument, test=test,
-                            block_length=block_length, details=details)
+                            block_length=block_length, details=details, placebo=placebo, placebo_note=placebo_note)
     if lag is None:
         warnings.warn(_ALL_REJECTED.format(max_lag=max_lag, alpha=alpha, misfit=_MISFIT[name]), stacklevel=2)
+    if result.calibrated is False:
+        warnings.warn(_NOT_CALIBRATED.format(
+            lags=", ".join(str(t.lag) for t in placebo), p=result.placebo_p_value, alpha=alpha,
+            longest=max_lag + 1, lag=lag, misfit=_MISFIT[name]), stacklevel=2)
     return result
+
+
+def _placebo_tests(search: _Search, max_lag: int, count: int, alpha: float) -> tuple[tuple[LagTest, ...], str]:
+    """The tests of lags ``max_lag + 1 .. max_lag + count``, stopping at the first the data are too short for."""
+    tests = []
+    for k in range(max_lag + 1, max_lag + count + 1):
+        try:
+            tests.append(search.lag_test(k, alpha))
+        except ValueError as err:  # too few pairs or blocks at this lag: so at every later one
+            return tuple(tests), f"lag {k} not tested: {err}"
+    return tuple(tests), ""

@@ -12,6 +12,13 @@ Examples:
     ...                         instrument="state_action", test="moment", block_length=50)
     >>> result.lag, result.p_values
     (2, [1e-06, 0.4])
+    >>> result.calibrated is None        # no placebo lag was tested
+    True
+    >>> placebo = (LagTest(3, 860, 17, 0.7, False, (TestOutcome("moment", 5.0, 8, 0.7),)),)
+    >>> checked = IVSearchResult(lag=2, alpha=0.01, tests=(t1, t2), regression="kernel", instrument="state_action",
+    ...                          test="moment", block_length=50, placebo=placebo)
+    >>> checked.placebo_p_value, checked.calibrated
+    (0.7, True)
 """
 from __future__ import annotations
 
@@ -115,6 +122,11 @@ class IVSearchResult:
         test: which tests decide: ``"moment"``, ``"hsic"`` or ``"combined"``.
         block_length: pairs per block of the serial-dependence nulls.
         details: settings chosen from the data (folds, directions, ...), for the record.
+        placebo: the tests of the placebo lags ``max_lag + 1, ...``, run after the search with the same
+            test and level. They are valid instruments whenever the confounding lasts at most
+            ``max_lag + 1`` steps (the premise of searching ``1..max_lag``), so a calibrated test rejects
+            them with probability at most ``alpha`` (Bonferroni).
+        placebo_note: why fewer placebo lags than asked for were tested (too few pairs or blocks).
     """
 
     lag: int | None
@@ -125,6 +137,23 @@ class IVSearchResult:
     test: str
     block_length: int
     details: tuple[tuple[str, object], ...] = ()
+    placebo: tuple[LagTest, ...] = ()
+    placebo_note: str = ""
+
+    @property
+    def placebo_p_value(self) -> float:
+        """Bonferroni combination of the placebo lags' p-values (``nan`` when none was tested)."""
+        if not self.placebo:
+            return math.nan
+        return min(1.0, len(self.placebo) * min(t.p_value for t in self.placebo))
+
+    @property
+    def calibrated(self) -> bool | None:
+        """``False`` when the placebo check rejects (the p-values are not to be trusted on these data),
+        ``True`` when it passes, ``None`` when no placebo lag was tested."""
+        if not self.placebo:
+            return None
+        return bool(self.placebo_p_value > self.alpha)
 
     @property
     def lags(self) -> list[int]:
@@ -151,10 +180,11 @@ class IVSearchResult:
         """Per lag: pairs, blocks, the lag's p-value and every test (statistic, df, p-value); the lag is marked.
 
         A test that did not run shows ``-`` and its reason below the table; ``*`` marks the tests that
-        decide (their Bonferroni combination is the lag's p-value).
+        decide (their Bonferroni combination is the lag's p-value). The placebo lags follow, then the
+        placebo check's verdict.
         """
         names = []
-        for t in self.tests:
+        for t in self.tests + self.placebo:
             for o in t.tests:
                 if o.name not in names:
                     names.append(o.name)
@@ -163,7 +193,7 @@ class IVSearchResult:
             head += f" {name + ' stat':>13} {'df':>4} {name + ' p':>10}"
         lines = [head, "-" * (len(head) + 30)]
         notes = []
-        for t in self.tests:
+        for t, is_placebo in [(t, False) for t in self.tests] + [(t, True) for t in self.placebo]:
             row = f"{t.lag:>4} {t.num_pairs:>8} {t.num_blocks:>6} {t.p_value:>10.3g}"
             for name in names:
                 o = t.outcome(name)
@@ -176,14 +206,25 @@ class IVSearchResult:
                 if o.note and not o.ran:
                     notes.append(f"lag {t.lag}, {name}: did not run ({o.note})")
             decision = "reject" if t.reject else "accept"
-            if t.lag == self.lag:
+            if is_placebo:
+                decision = "placebo, " + ("rejects" if t.reject else "passes")
+            elif t.lag == self.lag:
                 decision += "  <- instrument s_{t-%d}" % t.lag
             lines.append(f"{row}  {decision}")
         first_notes = {o.name: o.note for o in self.tests[0].tests if o.note and o.ran} if self.tests else {}
         for name, note in first_notes.items():
             lines.append(f"{name}: {note}")
         lines.extend(notes)
+        lines.append(self._placebo_line())
         return "\n".join(lines)
+
+    def _placebo_line(self) -> str:
+        if not self.placebo:
+            return "placebo check: not run" + (f" ({self.placebo_note})" if self.placebo_note else "")
+        lags = ", ".join(str(t.lag) for t in self.placebo)
+        verdict = "passes" if self.calibrated else "REJECTS: the p-values are not calibrated on these data"
+        return (f"placebo check (lags {lags}, valid if the confounding lasts <= {self.placebo[0].lag + 1} steps): "
+                f"p = {self.placebo_p_value:.3g}, {verdict}")
 
     def __repr__(self) -> str:
         chosen = "None (every lag rejected)" if self.lag is None else str(self.lag)

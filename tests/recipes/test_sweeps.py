@@ -40,6 +40,7 @@ def test_iv_multirun_writes_one_row_per_cell_and_a_rerun_skips_them(tmp_path, co
     for name, row in rows.items():
         assert row["num_trajectories"] == int(name.split("_N")[1].split("_")[0])
         assert row["true_lag"] == 2 and len(row["p_values"]) == 4
+        assert isinstance(row["calibrated"], bool) and 0 <= row["placebo_p_value"] <= 1  # placebo lags 5, 6
         assert row["exact"] == (row["lag"] == 2) and row["valid"] == (row["lag"] is not None and row["lag"] >= 2)
         assert row["num_steps"] == row["num_trajectories"] * 120  # Linear episodes run to the cap
         assert row["code"].startswith("c2l_rl ") and row["settings"]["max_steps"] == 120

@@ -3,6 +3,7 @@ reproducibility, the result table and validation. (Gym-shaped systems: test_stag
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import numpy as np
@@ -66,12 +67,32 @@ def _smooth_nonlinear_policy():
 def test_misspecified_linear_l_rejects_every_lag_and_the_default_recovers():
     data = linear_tcn(20, 1000, 3, "laplace", seed=7, policy=_smooth_nonlinear_policy())
     misfit = r"a linear l that cannot fit the expert \(use regression='kernel'\)"
-    with pytest.warns(UserWarning, match=r"every lag 1..4 was rejected.*" + misfit):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         linear = find_valid_iv(data, max_lag=4, regression="linear", seed=0)
+    messages = [str(w.message) for w in caught]
     assert linear.lag is None
-    default = find_valid_iv(data, max_lag=4, seed=0)
+    assert any(re.search(r"every lag 1..4 was rejected.*" + misfit, m) for m in messages), messages
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # neither warning for the well-specified regression
+        default = find_valid_iv(data, max_lag=4, seed=0)
     assert default.regression == "kernel" and default.test == "moment"
     assert default.lag == 2, default.table()
+    assert default.calibrated is True and default.placebo_p_value > default.alpha, default.table()
+
+
+def test_placebo_lags_option_and_short_episodes():
+    data = linear_tcn(10, 60, 2, "laplace", seed=8)
+    assert find_valid_iv(data, max_lag=2, regression="linear", seed=0, placebo_lags=0).calibrated is None
+    three = find_valid_iv(data, max_lag=2, regression="linear", seed=0, placebo_lags=3)
+    assert [t.lag for t in three.placebo] == [3, 4, 5]
+    assert three.placebo_p_value == pytest.approx(min(1.0, 3 * min(t.p_value for t in three.placebo)))
+    assert three.p_values == find_valid_iv(data, max_lag=2, regression="linear", seed=0).p_values
+    # one 55-step episode: lag k has 54 - k pairs, and a lag needs at least 50
+    one = linear_tcn(1, 55, 2, "laplace", seed=8)
+    short = find_valid_iv(one, max_lag=2, regression="linear", seed=0, block_length=5, placebo_lags=3)
+    assert [t.lag for t in short.placebo] == [3, 4]
+    assert "lag 5 not tested: Lag 5 has 49 usable pairs" in short.placebo_note, short.placebo_note
 
 
 # ------------------------------------------------------------------ layouts, reproducibility, result

@@ -1,8 +1,8 @@
 """Stage I at gym shapes: a nonlinear MLP expert with state dim 20-28 and action dim 6-8 (tests/stats/systems.py).
 
 What is asserted: the level at valid lags (duration 1 and the valid lags of d = 3), power at invalid
-lags and the exact lag, that the moment test runs at HalfCheetah / Ant dimensions, and that
-cross-fitting leaks nothing (a trajectory's residual does not depend on its own actions).
+lags and the exact lag, that the placebo check flags a misspecified test, that the moment test runs at
+HalfCheetah / Ant dimensions, and that cross-fitting leaks nothing (a trajectory's residual does not depend on its own actions).
 """
 from __future__ import annotations
 
@@ -45,6 +45,20 @@ def test_power_at_invalid_lags_finds_d_minus_1():
     result = find_valid_iv(data, max_lag=5, seed=0)
     assert result.lag == 3, result.table()
     assert result.tests[0].p_value < 1e-8 and result.tests[1].p_value < result.alpha
+
+
+@pytest.mark.parametrize("duration", [1, 2])
+def test_placebo_check_flags_a_misspecified_test_and_passes_the_default(duration):
+    """The placebo lags 4, 5 are valid here. A linear ``l`` of the MLP expert leaves an error that the slow
+    positions carry past ``max_lag``: its test rejects every lag, and the check says so. The default passes."""
+    data = mlp_tcn(12, 600, duration, seed=610, scale=0.6)
+    with pytest.warns(UserWarning, match=r"rejects the placebo lags 4, 5 .* not calibrated on these data: a linear l"):
+        linear = find_valid_iv(data, max_lag=3, regression="linear", seed=0)
+    assert linear.calibrated is False and linear.placebo_p_value <= linear.alpha, linear.table()
+    assert "REJECTS: the p-values are not calibrated" in linear.table()
+    default = find_valid_iv(data, max_lag=3, seed=0)
+    assert [t.lag for t in default.placebo] == [4, 5]
+    assert default.calibrated is True and default.placebo_p_value > 0.01, default.table()
 
 
 @pytest.mark.parametrize("state_dim, action_dim", [(26, 6), (28, 8)])
