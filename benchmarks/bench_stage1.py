@@ -29,7 +29,7 @@ Usage::
 
     nohup nice -n 5 python benchmarks/bench_stage1.py gym --rounds 40 > outputs/stage1_bench/gym.log 2>&1 &
     python benchmarks/bench_stage1.py gym --kinds size --rounds 14   # 42 duration-1 datasets per env
-    python benchmarks/bench_stage1.py placebo --kinds size      # the placebo check on those datasets
+    python benchmarks/bench_stage1.py placebo --kinds size --ns 10 50   # the placebo check on those datasets
     python benchmarks/bench_stage1.py report
     python benchmarks/bench_stage1.py linear --datasets 20
     python benchmarks/bench_stage1.py cost
@@ -183,7 +183,7 @@ def run_gym(args):
 def run_placebo(args):
     """The placebo check on the datasets of earlier size / accuracy rows (their cached collections).
 
-    Stage I runs again on each dataset at the row's ``N`` and a ``kind="placebo"`` row records every
+    Stage I runs again on each dataset at the row's ``N`` (those in ``--ns``) and a ``kind="placebo"`` row records every
     p-value with the placebo lags' (``p_placebo``) and the verdict; the earlier rows stay as they are, and
     the report compares their moment p-values with the new run's (the rerun must reproduce them).
     """
@@ -199,7 +199,8 @@ def run_placebo(args):
             print(f"placebo: no cached dataset for {key}, skipped", flush=True)
             continue
         data, _ = gym_dataset(row["env"], row["d"], row["distribution"], row["seed"])
-        runs = _stage1_row(data, n_list=[r["N"] for r in row["runs"] if "p" in r], seed=row["seed"])
+        ns = [r["N"] for r in row["runs"] if "p" in r and r["N"] in {int(n) for n in args.ns}]
+        runs = _stage1_row(data, n_list=ns, seed=row["seed"])
         _append(path, dict(kind="placebo", of=row["kind"], env=row["env"], d=row["d"],
                            distribution=row["distribution"], seed=row["seed"], scale=row["scale"], runs=runs))
         print(f"placebo {row['kind']:8s} {row['env']:22s} d={row['d']} {row['distribution']:8s} seed={row['seed']}: "
