@@ -55,12 +55,13 @@ def run(cfg: dict) -> dict:
     print(format_summary(summarize_demonstrations(data)))
 
     # 2. Stage I: the nearest past state that passes the AB criterion (only if a method needs it).
-    lag = None
+    lag, calibrated = None, None
     if any(lag_source(m) == "stage1" for m in cfg["methods"]):
         search = utils.run_stage1(data, cfg, seed=seed)
-        lag = search.lag
+        lag, calibrated = search.lag, search.calibrated
         print(f"\n== Stage I: valid instrument s_(t-k) with k = {lag} "
-              f"(true nearest valid lag d-1 = {cfg['duration'] - 1})")
+              f"(true nearest valid lag d-1 = {cfg['duration'] - 1})"
+              + ("; the placebo check rejects, so do not trust this lag" if calibrated is False else ""))
         print(search)
 
     # 3. Stage II: every requested method, then the evaluation against the clean expert.
@@ -94,7 +95,7 @@ def run(cfg: dict) -> dict:
     print(utils.format_table(rows))
     seconds = time.perf_counter() - start
     peak_mb = utils.peak_memory_mb()
-    record = {"command": utils.command_line(), "code": code, "lag": lag, "rows": rows,
+    record = {"command": utils.command_line(), "code": code, "lag": lag, "stage1_calibrated": calibrated, "rows": rows,
               "wall_s": seconds, "peak_memory_mb": peak_mb, "config": cfg}
     write_json_atomic(log_dir / "results.json", utils.json_safe(record))
     print(f"\ntotal wall time {seconds:.1f} s, peak memory {peak_mb:.0f} MiB; logs and results.json in {log_dir}")

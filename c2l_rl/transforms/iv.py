@@ -145,12 +145,15 @@ class IVFinder(Transform):
     def fit(self, data: TensorDictBase) -> IVFinder:
         """Runs :func:`c2l_rl.find_valid_iv` on ``data`` and keeps the lag it finds.
 
+        The full result is kept as ``search_result``; its placebo check's warning (the test is not
+        calibrated on these data) reaches the caller.
+
         Raises:
             ValueError: when every lag up to ``max_lag`` is rejected (the table is in the
                 message), or for invalid data (see :func:`c2l_rl.find_valid_iv`).
         """
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the all-rejected case is raised below
+            warnings.filterwarnings("ignore", message="find_valid_iv: every lag")  # raised below
             result = find_valid_iv(data, max_lag=self.max_lag, keys=self.data_keys, **self.search_kwargs)
         self.search_result = result
         if result.lag is None:

@@ -10,6 +10,8 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 from c2l_rl import IVFinder, collect_demonstrations, make_env
 
+from tests.stats.systems import mlp_tcn
+
 
 def _toy(lengths, T, *, done_at=None):
     """[N, T] data whose observation encodes (row, t) as row * 100 + t; rows padded after their length."""
@@ -132,11 +134,20 @@ def test_fit_finds_the_lag_and_reports_failure():
                                   confounding=dict(duration=4, distribution="laplace", scale=0.5))
     finder = IVFinder(max_lag=5, search_kwargs=dict(seed=0, regression="linear")).fit(data)  # linear expert
     assert finder.lag == 3
-    assert finder.search_result.lag == 3
+    assert finder.search_result.lag == 3 and finder.search_result.calibrated is True
     out = finder(data.clone())
     assert (out["iv_lag"] == 3).all()
     with pytest.raises(ValueError, match="every lag 1..2 was rejected"):
         IVFinder(max_lag=2, search_kwargs=dict(seed=0, regression="linear")).fit(data)
+
+
+def test_fit_passes_the_placebo_warning_on():
+    data = mlp_tcn(12, 600, 1, seed=610, scale=0.6)  # a linear l of an MLP expert: not calibrated
+    finder = IVFinder(max_lag=3, search_kwargs=dict(seed=0, regression="linear"))
+    with pytest.warns(UserWarning, match="rejects the placebo lags 4, 5"):
+        with pytest.raises(ValueError, match="every lag 1..3 was rejected"):
+            finder.fit(data)
+    assert finder.search_result.calibrated is False
 
 
 def test_validation():
