@@ -328,22 +328,37 @@ def iv_cell_order(key: tuple) -> tuple:
 
 def iv_table(by_env: dict, *, weights: str = "ones") -> str:
     """Markdown: exact / valid accuracy per cell (d, distribution, N), one column pair per env; only the
-    rows whose confounder has the k-TCN coefficients ``weights`` (empty string when there are none)."""
+    rows whose confounder has the k-TCN coefficients ``weights`` (empty string when there are none).
+
+    Where an env's rows record Stage I's placebo check (``calibrated``), a third column gives the share of
+    datasets it flagged (``calibrated`` false: the test's p-values are not to be trusted there).
+
+    Examples:
+        >>> row = lambda lag, calibrated: dict(env="A", duration=3, distribution="normal", num_trajectories=50,
+        ...                                    exact=lag == 2, valid=lag >= 2, calibrated=calibrated)
+        >>> print(iv_table({"A": [row(2, True), row(1, False)]}))
+        | d | distribution | N | A exact | A valid | A flagged |
+        |---|---|---|---|---|---|
+        | 3 | normal | 50 | 50% (2) | 50% (2) | 50% (2) |
+    """
     by_env = {e: [r for r in rows if confounder_weights(r) == weights] for e, rows in by_env.items()}
     by_env = {e: rows for e, rows in by_env.items() if rows}
     if not by_env:
         return ""
     envs = ordered_envs(by_env)
+    flags = {e: ("exact", "valid") + (("flagged",) if any("calibrated" in r for r in by_env[e]) else ())
+             for e in envs}
     keys = sorted({(r["duration"], r["distribution"], r["num_trajectories"]) for e in envs for r in by_env[e]},
                   key=iv_cell_order)
-    head = "| d | distribution | N | " + " | ".join(f"{e} exact | {e} valid" for e in envs) + " |"
-    lines = [head, "|" + "---|" * (3 + 2 * len(envs))]
+    head = "| d | distribution | N | " + " | ".join(f"{e} {flag}" for e in envs for flag in flags[e]) + " |"
+    lines = [head, "|" + "---|" * (3 + sum(len(f) for f in flags.values()))]
     for key in keys:
         cells = []
         for env in envs:
             group = iv_cells(by_env[env], weights=weights).get(key, [])
-            for flag in ("exact", "valid"):
-                p, _, n = rate([r[flag] for r in group])
+            for flag in flags[env]:
+                values = [r.get("calibrated") is False for r in group] if flag == "flagged" else [r[flag] for r in group]
+                p, _, n = rate(values)
                 cells.append("–" if n == 0 else f"{p:.0%} ({n})")
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
