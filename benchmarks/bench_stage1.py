@@ -346,10 +346,43 @@ def placebo_block(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def placebo_accuracy_block(rows: list[dict]) -> str:
+    """The placebo check on the accuracy datasets (d = 2..7, all placebo lags valid): RESULTS.md's block
+    ``placebo check (accuracy datasets)``.
+
+    Per env and N: datasets checked, how many the check flags, and how many answers are valid (a lag
+    ``>= d - 1``) among the datasets it lets through and among those it flags. The runs come from accuracy
+    rows that record the check and from ``kind="placebo"`` rows of accuracy datasets.
+
+    >>> row = dict(kind="accuracy", env="AntBullet", d=3, distribution="normal", seed=1,
+    ...            runs=[dict(N=50, lag=2, p=[0.0, 0.5], calibrated=True), dict(N=10, lag=1, p=[0.2, 0.5])])
+    >>> placebo_accuracy_block([row]).splitlines()[2]
+    '| AntBullet | 50 | 1 | 0/1 | 1/1 | 0/0 |'
+    """
+    checked = {}
+    for row in rows:
+        if row["kind"] == "accuracy" or (row["kind"] == "placebo" and row["of"] == "accuracy"):
+            for run in row["runs"]:
+                if "calibrated" in run and run["calibrated"] is not None:
+                    key = (row["env"], row["d"], row["distribution"], row["seed"], run["N"])
+                    checked[key] = (run["lag"] is not None and run["lag"] >= row["d"] - 1, run["calibrated"])
+    lines = ["| env | N | datasets | flagged | valid answers, not flagged | valid answers, flagged |",
+             "|---|---|---|---|---|---|"]
+    for env in GYM_ENVS:
+        for n in sorted({key[4] for key in checked if key[0] == env}):
+            runs = [v for key, v in checked.items() if key[0] == env and key[4] == n]
+            passed = [valid for valid, calibrated in runs if calibrated]
+            flagged = [valid for valid, calibrated in runs if not calibrated]
+            lines.append(f"| {env} | {n} | {len(runs)} | {len(flagged)}/{len(runs)} | {sum(passed)}/{len(passed)} | "
+                         f"{sum(flagged)}/{len(flagged)} |")
+    return "\n".join(lines) + "\n"
+
+
 #: The RESULTS.md blocks this script generates (``<!-- BEGIN bench_stage1: <name> -->``): name -> builder
 #: from the rows of ``stage1_gym.jsonl``. ``tests/test_results_md.py`` rebuilds them from the committed rows.
 RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block, "accuracy at N = 50": accuracy_block,
-                     "placebo check (duration 1)": placebo_block}
+                     "placebo check (duration 1)": placebo_block,
+                     "placebo check (accuracy datasets)": placebo_accuracy_block}
 BLOCK_SOURCE = "bench_stage1"
 
 
@@ -411,7 +444,8 @@ def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
         if any(row["kind"] == "placebo" for row in rows):
             lines += ["### Placebo check (lags 9, 10) on the duration-1 datasets\n",
                       "Per dataset, Stage I reruns with the placebo lags; flagged: their Bonferroni p-value is "
-                      "below the level (`IVSearchResult.calibrated` false).\n", placebo_block(rows)]
+                      "below the level (`IVSearchResult.calibrated` false).\n", placebo_block(rows),
+                      "\n### Placebo check on the accuracy datasets (d = 2..7)\n", placebo_accuracy_block(rows)]
     secs = [(row["env"], r["N"], r["seconds"]) for row in rows if row["kind"] != "placebo" for r in row["runs"]
             if "seconds" in r]
     lines.append("### Stage I wall time per dataset (median seconds, shared 2-core machine)\n")
