@@ -27,6 +27,12 @@ The parts, each in its own module:
   ``test="auto"`` decides with the moment test for ``"state_action"`` (HSIC also runs and is
   reported), with HSIC for ``"state"``, and with both (Bonferroni) for a linear regression.
 
+* **Placebo check**: after the search the lags ``max_lag + 1, max_lag + 2`` are tested the same way. They
+  are valid whenever the confounding lasts at most ``max_lag + 1`` steps, the premise of the search, so
+  rejecting them (Bonferroni, level ``alpha``) shows that the p-values are not calibrated on these data
+  (``IVSearchResult.calibrated`` is ``False``, with a warning). It sees a leak of ``l``'s error that
+  persists past ``max_lag``, not one that decays before it.
+
 One p-value per lag, on all pairs; every knob that depends on the data is a rule of this package
 applied to unlabelled data (instrument directions from the states and instruments only, block length
 and level from the number of pairs), none is chosen by identification accuracy.
@@ -46,6 +52,8 @@ Examples:
     2
     >>> [t.reject for t in result.tests]
     [True, False, False, False]
+    >>> [t.lag for t in result.placebo], result.calibrated   # placebo lags 5, 6 (valid) are not rejected
+    ([5, 6], True)
 """
 from __future__ import annotations
 
@@ -75,8 +83,8 @@ from c2l_rl.stats.results import IVSearchResult, LagTest, TestOutcome
 from c2l_rl.validation import check_int, check_probability, check_seed
 
 __all__ = [
-    "DEFAULT_ALPHA", "DEFAULT_FOLDS", "DEFAULT_PLACEBO_LAGS", "INSTRUMENTS", "REGRESSIONS", "TESTS", "IVSearchResult", "LagTest",
-    "default_alpha", "find_valid_iv",
+    "DEFAULT_ALPHA", "DEFAULT_FOLDS", "DEFAULT_PLACEBO_LAGS", "INSTRUMENTS", "REGRESSIONS", "TESTS",
+    "IVSearchResult", "LagTest", "default_alpha", "find_valid_iv",
 ]
 
 #: Largest default level of a lag's test (the default is ``min(DEFAULT_ALPHA, 10 / n)``).
@@ -364,8 +372,8 @@ def find_valid_iv(
 
     Returns:
         An :class:`~c2l_rl.stats.results.IVSearchResult`: ``.lag`` (``None`` with a warning when every
-        lag is rejected), ``.calibrated`` (the placebo check), ``.p_values``, ``.tests`` (per lag, every test with its statistic, df and
-        p-value), ``.table()``.
+        lag is rejected), ``.calibrated`` (the placebo check), ``.p_values``, ``.tests`` (per lag, every
+        test with its statistic, df and p-value), ``.table()``.
 
     Raises:
         ValueError: for ``max_lag < 1``, ``max_lag >=`` the longest episode, missing keys, NaN/inf, a lag
