@@ -25,6 +25,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from c2l_rl.stats.block_null import bonferroni
+
 __all__ = ["IVSearchResult", "LagTest", "TestOutcome"]
 
 
@@ -143,9 +145,7 @@ class IVSearchResult:
     @property
     def placebo_p_value(self) -> float:
         """Bonferroni combination of the placebo lags' p-values (``nan`` when none was tested)."""
-        if not self.placebo:
-            return math.nan
-        return min(1.0, len(self.placebo) * min(t.p_value for t in self.placebo))
+        return bonferroni([t.p_value for t in self.placebo])
 
     @property
     def calibrated(self) -> bool | None:
