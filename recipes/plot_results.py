@@ -21,7 +21,8 @@ whose lower edge ``mean - std`` is not positive is drawn down to ``mean / 10``. 
 the numbers as Markdown tables: per T2 setting the mean ± std table (:func:`policy_table`), then (``paired: true``, the default) each method
 against the baselines ``paired_baselines`` paired by seed: wins, mean difference and a bootstrap interval
 (:func:`paired_table`), and the evaluation standard error of the normalised return beside its spread over
-seeds (:func:`evaluation_noise_table`).
+seeds (:func:`evaluation_noise_table`), and the C2L paper's claim judged on the confounded rows, pair by pair
+(:func:`c2l_claims_table`).
 
 Usage (a Hydra app; config ``recipes/config/plot_results.yaml``)::
 
@@ -658,10 +659,78 @@ def dml_il_claims_table(by_env: dict, *, mse_key: str) -> str:
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
+#: The C2L paper's claim checked by :func:`c2l_claims_table`: its two methods beat each rival on action MSE and
+#: return in at least ``CLAIM_MIN_WINS`` of ``CLAIM_PAIRS`` paired seeds, at every N from ``CLAIM_MIN_TRAJECTORIES`` on.
+CLAIM_METHODS = ("c2l", "c2l_star")
+CLAIM_RIVALS = ("bc", "doubil", "residuil")
+CLAIM_MIN_TRAJECTORIES = 30
+CLAIM_MIN_WINS, CLAIM_PAIRS = 4, 5
+
+
+def claim_verdict(wins: int, pairs: int) -> str:
+    """``holds``, ``fails`` or ``open`` for ``wins`` of ``pairs`` paired seeds against the 4-of-5 claim.
+
+    ``fails`` as soon as more seeds are lost than the claim allows (2 of the paper's 5), ``holds`` once at
+    least 5 pairs are in and 4 in 5 of them are won, ``open`` in between (too few pairs to decide).
+
+    Examples:
+        >>> claim_verdict(4, 5), claim_verdict(3, 5), claim_verdict(2, 2), claim_verdict(0, 2)
+        ('holds', 'fails', 'open', 'fails')
+    """
+    if not 0 <= wins <= pairs:
+        raise ValueError(f"need 0 <= wins <= pairs, got wins={wins}, pairs={pairs}.")
+    if pairs - wins > CLAIM_PAIRS - CLAIM_MIN_WINS:
+        return "fails"
+    if pairs >= CLAIM_PAIRS and wins * CLAIM_PAIRS >= CLAIM_MIN_WINS * pairs:
+        return "holds"
+    return "open"
+
+
+def c2l_claims_table(by_env: dict, *, mse_key: str, setting: str = "confounded") -> str:
+    """Markdown: the C2L paper's claim checked on the rows of ``setting``, per (env, N ≥ 30, method, metric).
+
+    The claim (:data:`CLAIM_METHODS` beat each of :data:`CLAIM_RIVALS` on ``mse_key`` and on the env's
+    :func:`return_key` in at least 4 of 5 paired seeds from N = 30 on) is judged per comparison by
+    :func:`claim_verdict`; a line's verdict is ``fails`` if any comparison fails, ``holds`` if all hold,
+    ``open`` otherwise. Ties count as losses. Empty without rows of both a claim method and a rival.
+    """
+    rivals_head = " | ".join(f"wins vs {METHOD_LABELS[m]}" for m in CLAIM_RIVALS)
+    lines = [f"| env | N | method | metric | {rivals_head} | claim |", "|" + "---|" * (5 + len(CLAIM_RIVALS))]
+    for env in ordered_envs(by_env):
+        rows = [r for r in by_env[env] if r["setting"] == setting and r["num_trajectories"] >= CLAIM_MIN_TRAJECTORIES]
+        metrics = {m: ok_values(rows, m) for m in (mse_key, return_key(env))}
+        for n in sorted({r["num_trajectories"] for r in rows}):
+            for method in CLAIM_METHODS:
+                for metric, values in metrics.items():
+                    mine = values.get((method, n))
+                    if not mine:
+                        continue
+                    higher = metric in HIGHER_IS_BETTER
+                    counts, verdicts = [], []
+                    for rival in CLAIM_RIVALS:
+                        theirs = values.get((rival, n), {})
+                        seeds = sorted(set(mine) & set(theirs))
+                        if not seeds:
+                            counts.append("–")
+                            verdicts.append("open")
+                            continue
+                        wins = sum((mine[s] > theirs[s]) if higher else (mine[s] < theirs[s]) for s in seeds)
+                        counts.append(f"{wins}/{len(seeds)}")
+                        verdicts.append(claim_verdict(wins, len(seeds)))
+                    if all(c == "–" for c in counts):
+                        continue
+                    verdict = ("fails" if "fails" in verdicts else "holds" if set(verdicts) == {"holds"}
+                               else "open")
+                    lines.append(f"| {env} | {n} | {METHOD_LABELS[method]} | `{metric}` | " + " | ".join(counts)
+                                 + f" | {verdict} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def tables_markdown(iv: dict, policy: dict, *, profile: str, mse_key: str, baselines=PAIRED_BASELINES,
                     paired: bool = True) -> str:
     """Every Markdown table of one profile's rows: T1 accuracy, then per T2 setting the mean ± std table,
-    the paired comparisons with ``baselines`` and the evaluation-noise table, then the cell wall times."""
+    the paired comparisons with ``baselines`` and the evaluation-noise table, then the C2L paper's claim
+    (:func:`c2l_claims_table`), DML-IL's (:func:`dml_il_claims_table`) and the cell wall times."""
     parts = []
     if iv:
         parts += ["## T1: identification accuracy, exact / valid (datasets)\n", iv_table(iv), ""]
@@ -682,6 +751,10 @@ def tables_markdown(iv: dict, policy: dict, *, profile: str, mse_key: str, basel
         noise = evaluation_noise_table(policy, setting)
         if noise:
             parts += [f"### T2: {setting}, evaluation noise vs seed spread\n", noise, ""]
+    c2l_claims = c2l_claims_table(policy, mse_key=mse_key)
+    if c2l_claims:
+        parts += [f"## T2: C2L's paper claim (C2L and C2L* beat BC, DoubIL and ResiduIL in ≥ {CLAIM_MIN_WINS} of "
+                  f"{CLAIM_PAIRS} paired seeds from N = {CLAIM_MIN_TRAJECTORIES} on), confounded\n", c2l_claims, ""]
     claims = dml_il_claims_table(policy, mse_key=mse_key)
     if claims:
         parts += ["## T2: DML-IL against its paper's claim (best in every env)\n", claims, ""]

@@ -200,3 +200,40 @@ def test_dml_il_claims_table_matches_the_rows():
         assert line[8] == line[9] == "–"  # no ResiduIL or C2L* rows
     assert plot_results.dml_il_claims_table({ENV: [r for r in rows if r["method"] != "dml_il"]},
                                             mse_key="mse_confounded") == ""
+
+
+def claim_rows() -> list[dict]:
+    """Confounded rows at N = 20, 30 (5 seeds) and 40 (2 seeds, too few to decide). At N = 30 C2L beats every
+    rival on MSE but loses BC's return in seeds 0 and 1; C2L* loses DoubIL's MSE in every seed."""
+    rows = []
+    mse = {"bc": 1.0, "doubil": 0.5, "residuil": 0.8, "c2l": 0.4, "c2l_star": 0.55}
+    j_norm = {"bc": 0.5, "doubil": 0.4, "residuil": 0.3, "c2l": 0.6, "c2l_star": 0.7}
+    for n, seeds in ((20, range(5)), (30, range(5)), (40, range(2))):
+        for method in mse:
+            for seed in seeds:
+                j = j_norm[method] - (0.2 if (method, n) == ("c2l", 30) and seed < 2 else 0.0) + 0.001 * seed
+                rows.append({"sweep": "policy", "env": ENV, "setting": "confounded", "method": method,
+                             "num_trajectories": n, "seed": seed, "status": "ok", "mse_confounded": mse[method],
+                             "J_normalized": j})
+    return rows
+
+
+def test_c2l_claims_table_judges_each_pair_of_seeds():
+    rows = claim_rows()
+    table = plot_results.c2l_claims_table({ENV: rows}, mse_key="mse_confounded")
+    lines = {(c[1], c[2], c[3].strip("`")): c[4:] for c in
+             ([x.strip() for x in line.strip().strip("|").split("|")] for line in table.splitlines()[2:])}
+    assert {n for n, _, _ in lines} == {"30", "40"}  # N = 20 is below the claim's range
+    assert lines[("30", "C2L", "mse_confounded")] == ["5/5", "5/5", "5/5", "holds"]
+    assert lines[("30", "C2L", "J_normalized")] == ["3/5", "3/5", "5/5", "fails"]  # seeds 0, 1 drop by 0.2; a tie loses
+    assert lines[("30", "C2L*", "mse_confounded")] == ["5/5", "0/5", "5/5", "fails"]
+    assert lines[("40", "C2L*", "J_normalized")] == ["2/2", "2/2", "2/2", "open"]
+    assert plot_results.c2l_claims_table({ENV: [r for r in rows if r["num_trajectories"] < 30]},
+                                         mse_key="mse_confounded") == ""
+
+
+def test_claim_verdict_validates_its_counts():
+    assert plot_results.claim_verdict(5, 5) == "holds"
+    assert plot_results.claim_verdict(1, 3) == "fails"
+    with pytest.raises(ValueError, match="wins <= pairs"):
+        plot_results.claim_verdict(3, 2)
