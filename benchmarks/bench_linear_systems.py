@@ -1,0 +1,293 @@
+"""Every Stage II method on ground truth: the LQR gain error on random Linear systems, at two dataset sizes.
+
+For each ``system_seed`` in ``--systems`` (default 0..9; ``make_env("Linear", system_seed=s)`` draws a new
+``(A, B)`` and so a new LQR expert ``a = -K s``), collect ``max(--ns)`` trajectories of ``--max-steps`` steps
+under the main job's confounding (d = 3 Laplace confounders of std 0.5: ``recipes/config/c2l.yaml`` with
+``env=Linear``), then train every method on the first ``N`` trajectories for each ``N`` in ``--ns`` and record
+``|K_hat - K|_F / |K|_F`` (:func:`c2l_rl.training.methods.linear_gain_error`). The datasets are nested, so
+the two sizes are paired per system as the methods are.
+
+The settings are the main job's: its Hydra config is composed here (``recipes/config/c2l.yaml``,
+``env=Linear``, plus ``--override`` items), so the benchmark trains what ``python recipes/c2l.py`` trains.
+The lag is the valid one nearest the confounder, ``k = d - 1`` (what Stage I answers in every committed
+Linear row); DoubIL and ResiduIL use ``k = 1``, which is invalid for d = 3.
+
+DML-IL variants train through :func:`c2l_rl.training.dml.train_dml_il` with linear nuisances (the true
+model class here; 1000 AdamW steps, lr 1e-2 decayed to 0), 5 folds per trajectory, ``K_mix = 5``, and the
+policy at lr 1e-2 decayed linearly to 0 (lr 3e-3 left the weak-instrument directions unconverged on systems
+1 and 3, judged by training loss before any row was reported):
+
+* ``dml_il``: the DML-IV score ``|g(z) - mean_m pi(h~)|^2``, U-statistic over ``M = 8`` histories;
+* ``dml_il_m1``: the same score with the papers' estimator, one history and the plain square;
+* ``dml_il_deepiv``: the cross-fitted DeepIV loss ``|a - mean_m pi(h~)|^2`` (``M = 8``, U-statistic);
+* ``dml_il_orthogonal``: the orthogonal (one-step corrected) score of :class:`~c2l_rl.objectives.dml.DMLIVLoss`.
+
+A consistent estimator's error shrinks as ``N`` grows (about ``1/2`` from 20 to 80 trajectories, as
+``1/sqrt(N)``); a biased one's levels off. The report shows both sizes paired per system, and each method
+against BC, C2L* and C2L.
+
+Usage::
+
+    nice -n 5 python benchmarks/bench_linear_systems.py run        # 10 systems x N = 20, 80; resumable
+    python benchmarks/bench_linear_systems.py run --systems 0 1 --ns 20 --methods bc c2l
+    python benchmarks/bench_linear_systems.py report --results-md RESULTS.md
+
+``run`` appends one JSON row per (system, N, method) to ``benchmarks/results/linear_systems.jsonl`` and
+skips the ones already there with the same settings and commit; ``report`` prints the tables and rebuilds
+the ``bench_linear_systems`` blocks of a Markdown file (``tests/test_results_md.py`` checks them).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # python benchmarks/bench_linear_systems.py: import the recipes package
+    sys.path.insert(0, str(ROOT))
+
+from c2l_rl import collect_demonstrations, load_expert, make_env  # noqa: E402
+from c2l_rl.aggregate import mean_std, paired_difference  # noqa: E402
+from c2l_rl.provenance import BENCHMARK_CODE, code_version  # noqa: E402
+from c2l_rl.training.dml import train_dml_il  # noqa: E402
+from c2l_rl.training.methods import linear_gain_error, method_lag, train_policy  # noqa: E402
+from recipes import utils  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results" / "linear_systems.jsonl"
+BLOCK_SOURCE = "bench_linear_systems"
+TRAIN_METHODS = ("bc", "doubil", "residuil", "c2l", "c2l_star")
+DML_NUISANCE = {"hidden_sizes": [], "steps": 1000, "lr": 1e-2, "batch_size": 256}
+DML_VARIANTS = {
+    "dml_il": {"score": "dml", "num_samples": 8, "unbiased": True},
+    "dml_il_m1": {"score": "dml", "num_samples": 1, "unbiased": False},
+    "dml_il_deepiv": {"score": "deepiv", "num_samples": 8, "unbiased": True},
+    "dml_il_orthogonal": {"score": "orthogonal", "num_samples": 8, "unbiased": True},
+}
+METHODS = (*TRAIN_METHODS, *DML_VARIANTS)
+DEFAULT_METHODS = (*TRAIN_METHODS, "dml_il")
+LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*",
+          "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
+          "dml_il_orthogonal": "DML-IL (orthogonal)"}
+#: The methods every other one is compared with in the report.
+REFERENCES = ("bc", "c2l_star", "c2l")
+
+
+def main_job_config(overrides=()) -> dict:
+    """The main job's resolved config on Linear (``recipes/config/c2l.yaml`` with ``env=Linear``).
+
+    Examples:
+        >>> cfg = main_job_config()
+        >>> cfg["env"], cfg["duration"], cfg["distribution"], cfg["actor"]["hidden_sizes"]
+        ('Linear', 3, 'laplace', [])
+    """
+    overrides = list(overrides)
+    if any(o.split("=", 1)[0].lstrip("+") == "env" for o in overrides):
+        raise ValueError("this benchmark runs the Linear env; drop the env=... override.")
+    with initialize_config_dir(config_dir=str(utils.CONFIG_DIR), version_base=None):
+        cfg = compose("c2l", overrides=["env=Linear", *overrides])
+    return utils.to_dict(cfg)
+
+
+def dml_config(cfg: dict, variant: str) -> dict:
+    """The DML-IL settings of ``variant`` (module docstring) on top of the main job's policy budget."""
+    train = dict(cfg["train"], lr=1e-2, lr_schedule="linear")
+    dml = dict(DML_VARIANTS[variant], folds=5, mixture_components=5, history=1, nuisance=DML_NUISANCE)
+    return {"actor": cfg["actor"], "train": train, "dml": dml}
+
+
+def settings_hash(cfg: dict, max_steps: int, data_seed: int, train_seed: int, collected: int) -> str:
+    """A short hash of everything a row depends on besides (system, N, method) and the code.
+
+    ``collected`` is the size of the dataset whose first N trajectories a row uses (``max(--ns)``): the
+    collection draws all of them at once, so a different size gives other first trajectories.
+    """
+    text = json.dumps({"cfg": cfg, "max_steps": max_steps, "data_seed": data_seed, "train_seed": train_seed,
+                       "collected": collected}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def read_rows(path: Path = RESULTS) -> list[dict]:
+    """The rows of ``path`` (none if it does not exist)."""
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, done: set) -> list[dict]:
+    """Rows of every (N, method) of one system that ``done`` lacks; appended to ``args.out`` as they finish."""
+    confounding = {"duration": cfg["duration"], "distribution": cfg["distribution"], "scale": cfg["scale"]}
+    valid_lag = cfg["duration"] - 1
+    data_seed = args.data_seed + system
+    code = code_version(BENCHMARK_CODE)
+    n_max = max(ns)
+    digest = settings_hash(cfg, args.max_steps, args.data_seed, args.seed, n_max)
+    methods = sorted(methods, key=lambda m: m != "bc")
+    todo = [(n, m) for n in ns for m in methods if (system, n, m, digest, code) not in done]
+    if not todo:
+        return []
+    env = make_env("Linear", system_seed=system, batch_size=[n_max], max_steps=args.max_steps)
+    gain = env.base_env.expert_gain
+    data = collect_demonstrations(env, load_expert("Linear", system_seed=system), n_max, max_steps=args.max_steps,
+                                  seed=data_seed, frames_per_batch=n_max * args.max_steps, confounding=confounding)
+    rows, bc_policies = [], {}
+    for n, method in todo:  # BC first per N: its policy is the others' rollout policy / warm start, as in the main job
+        subset = data[:n].clone()
+        start = time.perf_counter()
+        if method in DML_VARIANTS:
+            actor, _ = train_dml_il(subset, lag=valid_lag, cfg=dml_config(cfg, method), seed=args.seed,
+                                    progress=False)
+            lag = valid_lag
+        else:
+            actor, _ = train_policy(method, subset, lag=valid_lag, env_name="Linear", cfg=cfg, seed=args.seed,
+                                    env_kwargs={"system_seed": system}, bc_policy=bc_policies.get(n),
+                                    progress=False)
+            lag = method_lag(method, valid_lag)
+            if method == "bc":
+                bc_policies[n] = actor
+        row = {"system_seed": system, "num_trajectories": n, "method": method, "lag": lag,
+               "gain_error": linear_gain_error(actor, gain), "seconds": round(time.perf_counter() - start, 2),
+               "data_seed": data_seed, "collected_trajectories": n_max, "train_seed": args.seed,
+               "max_steps": args.max_steps,
+               "confounding": confounding, "settings_hash": digest, "code": code}
+        with open(args.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        rows.append(row)
+    return rows
+
+
+def _by_cell(rows: list[dict]) -> dict[tuple[str, int], dict[int, float]]:
+    """``{(method, N): {system: gain error}}``; a later row of the same cell replaces an earlier one."""
+    cells: dict[tuple[str, int], dict[int, float]] = {}
+    for r in rows:
+        cells.setdefault((r["method"], r["num_trajectories"]), {})[r["system_seed"]] = r["gain_error"]
+    return cells
+
+
+def _paired(errors: dict[int, float], reference: dict[int, float]) -> str:
+    """``wins/pairs, mean reduction [95% CI]`` of ``errors`` against ``reference`` over their common systems."""
+    systems = sorted(set(errors) & set(reference))
+    if len(systems) < 2:
+        return "–"
+    d = paired_difference([reference[s] for s in systems], [errors[s] for s in systems], seed=0)
+    return f"{d.wins}/{d.num_pairs}, {d.mean:+.3f} [{d.ci_low:+.3f}, {d.ci_high:+.3f}]"
+
+
+def comparison_block(rows: list[dict]) -> str:
+    """Markdown: per N, each method's gain error over the systems and its paired reduction against the references.
+
+    The reduction is ``reference error - method error`` (positive: the method is better), with wins and a
+    95% percentile bootstrap interval over the systems (bootstrap seed 0).
+    """
+    if not rows:
+        return ""
+    cells = _by_cell(rows)
+    methods = [m for m in METHODS if any(key[0] == m for key in cells)]
+    refs = [r for r in REFERENCES if r in methods]
+    lines = []
+    for n in sorted({r["num_trajectories"] for r in rows}):
+        systems = sorted({s for (m, size), errs in cells.items() if size == n for s in errs})
+        lines += [f"\n**N = {n} trajectories, {len(systems)} systems** (gain error `|K_hat − K|_F / |K|_F`; "
+                  "vs X: systems won, mean reduction X − method [95% CI])\n",
+                  "| method | lag | gain error, mean ± std | " + " | ".join(f"vs {LABELS[r]}" for r in refs) + " |",
+                  "|---|---|---|" + "---|" * len(refs)]
+        for method in methods:
+            errors = cells.get((method, n))
+            if not errors:
+                continue
+            lags = sorted({str(r["lag"]) if r["lag"] is not None else "–" for r in rows
+                           if r["method"] == method and r["num_trajectories"] == n})
+            mean, std = mean_std(list(errors.values()))
+            compared = ["–" if ref == method else _paired(errors, cells.get((ref, n), {})) for ref in refs]
+            lines.append(f"| {LABELS[method]} | {', '.join(lags)} | {mean:.3f} ± {std:.3f} | "
+                         + " | ".join(compared) + " |")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def consistency_block(rows: list[dict]) -> str:
+    """Markdown: each method's error at the smallest and largest N, paired per system, and their ratio.
+
+    ``ratio`` is the mean over systems of ``error(N_max) / error(N_min)``; ``systems improved`` counts the
+    systems whose error fell. A consistent estimator's ratio is near ``sqrt(N_min / N_max)``.
+    """
+    ns = sorted({r["num_trajectories"] for r in rows})
+    if len(ns) < 2:
+        return ""
+    small, large = ns[0], ns[-1]
+    cells = _by_cell(rows)
+    lines = [f"**From N = {small} to N = {large}** (`1/sqrt(N)` gives a ratio of {(small / large) ** 0.5:.2f})\n",
+             f"| method | error at N = {small} | error at N = {large} | mean ratio | systems improved |",
+             "|---|---|---|---|---|"]
+    for method in METHODS:
+        a, b = cells.get((method, small), {}), cells.get((method, large), {})
+        systems = sorted(set(a) & set(b))
+        if not systems:
+            continue
+        ratios = [b[s] / a[s] for s in systems if a[s] > 0]
+        ratio, _ = mean_std(ratios)
+        lines.append(f"| {LABELS[method]} | {mean_std([a[s] for s in systems])[0]:.3f} | "
+                     f"{mean_std([b[s] for s in systems])[0]:.3f} | {ratio:.2f} | "
+                     f"{sum(b[s] < a[s] for s in systems)}/{len(systems)} |")
+    return "\n".join(lines) + "\n"
+
+
+#: The RESULTS.md blocks ``report --results-md`` rebuilds (``<!-- BEGIN bench_linear_systems: name -->``).
+RESULTS_MD_BLOCKS = {"gain error per N": comparison_block, "consistency": consistency_block}
+
+
+def run(args) -> None:
+    if len(args.systems) < 2:
+        raise SystemExit("a paired comparison needs at least 2 systems")
+    if any(n < 2 for n in args.ns):
+        raise SystemExit(f"--ns must be at least 2 trajectories each, got {args.ns}")
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message="The name target_actor_network_params")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    cfg = main_job_config(args.override)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    done = {(r["system_seed"], r["num_trajectories"], r["method"], r.get("settings_hash"), r.get("code"))
+            for r in read_rows(args.out)}
+    for system in args.systems:
+        rows = run_system(system, sorted(set(args.ns)), list(args.methods), cfg, args, done)
+        print(f"system {system}: " + ", ".join(f"{r['method']}@{r['num_trajectories']} {r['gain_error']:.3f}"
+                                               for r in rows), flush=True)
+    print(comparison_block(read_rows(args.out)))
+
+
+def report(args) -> None:
+    rows = read_rows(args.out)
+    for name, build in RESULTS_MD_BLOCKS.items():
+        print(build(rows))
+    if args.results_md:
+        from c2l_rl._markdown import splice_block
+
+        for name, build in RESULTS_MD_BLOCKS.items():
+            splice_block(Path(args.results_md), name, build(rows), source=BLOCK_SOURCE)
+        print(f"rebuilt the {BLOCK_SOURCE} blocks of {args.results_md}")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("mode", choices=("run", "report"))
+    parser.add_argument("--systems", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--ns", type=int, nargs="+", default=[20, 80], help="trajectories per dataset")
+    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=METHODS)
+    parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--data-seed", type=int, default=1000, help="dataset seed = data_seed + system_seed")
+    parser.add_argument("--seed", type=int, default=0, help="training seed of every method")
+    parser.add_argument("--override", nargs="*", default=[], help="Hydra overrides of the main job's config")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--results-md", help="report: rebuild this file's bench_linear_systems blocks")
+    args = parser.parse_args(argv)
+    run(args) if args.mode == "run" else report(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
