@@ -1,8 +1,9 @@
 """RESULTS.md's generated blocks are what their scripts make of the committed rows.
 
 Each block ``<!-- BEGIN plot_results: profile=... envs=... mse_key=... -->`` ... ``END`` is rebuilt from
-``outputs/sweeps`` (rows from uncommitted code left out), and each ``<!-- BEGIN bench_stage1: ... -->`` block
-from ``benchmarks/results/stage1_gym.jsonl``; both are compared character for character, so a number in a
+``outputs/sweeps`` (rows from uncommitted code left out), each ``<!-- BEGIN bench_stage1: ... -->`` block
+from ``benchmarks/results/stage1_gym.jsonl`` and each ``bench_linear_systems`` block from
+``benchmarks/results/linear_systems.jsonl``; each is compared character for character, so a number in a
 generated table cannot drift from the rows it came from.
 """
 from __future__ import annotations
@@ -12,14 +13,21 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_stage1
+from benchmarks import bench_linear_systems, bench_stage1
 from c2l_rl._markdown import read_block
 from recipes import plot_results
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS_MD = ROOT / "RESULTS.md"
 BLOCKS = re.findall(r"<!-- BEGIN plot_results: (.+?) -->", RESULTS_MD.read_text())
-BENCH_BLOCKS = re.findall(rf"<!-- BEGIN {bench_stage1.BLOCK_SOURCE}: (.+?) -->", RESULTS_MD.read_text())
+#: The benchmarks whose blocks RESULTS.md holds: ``{source: (its blocks, a function giving its committed rows)}``.
+BENCHMARKS = {
+    bench_stage1.BLOCK_SOURCE: (bench_stage1.RESULTS_MD_BLOCKS,
+                                lambda: bench_stage1._rows(bench_stage1.RESULTS / "stage1_gym.jsonl")),
+    bench_linear_systems.BLOCK_SOURCE: (bench_linear_systems.RESULTS_MD_BLOCKS, bench_linear_systems.read_rows),
+}
+BENCH_BLOCKS = [(source, name) for source in BENCHMARKS
+                for name in re.findall(rf"<!-- BEGIN {source}: (.+?) -->", RESULTS_MD.read_text())]
 
 
 def test_results_md_has_generated_blocks():
@@ -37,12 +45,11 @@ def test_generated_block_matches_the_committed_rows(name):
         + (f" compare={options['compare']}" if options["compare"] else ""))
 
 
-@pytest.mark.parametrize("name", BENCH_BLOCKS)
-def test_benchmark_block_matches_the_committed_rows(name):
-    build = bench_stage1.RESULTS_MD_BLOCKS[name]
-    rows = bench_stage1._rows(bench_stage1.RESULTS / "stage1_gym.jsonl")
-    assert read_block(RESULTS_MD, name, source=bench_stage1.BLOCK_SOURCE) == build(rows), (
-        f"RESULTS.md block {name!r} is stale: run python benchmarks/bench_stage1.py report --results-md RESULTS.md")
+@pytest.mark.parametrize(("source", "name"), BENCH_BLOCKS)
+def test_benchmark_block_matches_the_committed_rows(source, name):
+    blocks, rows = BENCHMARKS[source]
+    assert read_block(RESULTS_MD, name, source=source) == blocks[name](rows()), (
+        f"RESULTS.md block {name!r} is stale: run python benchmarks/{source}.py report --results-md RESULTS.md")
 
 
 def test_splice_block_replaces_only_the_block(tmp_path):

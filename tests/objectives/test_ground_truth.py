@@ -6,19 +6,12 @@ confounders ``u ~ Laplace`` acting on 3 consecutive actions, ``a_t = -K s_t + u_
 instrument ``s_{t-k}`` is valid for ``k >= d - 1 = 2`` (what Stage I finds); ``k = 1`` is not.
 Every method fits a linear actor; the figure of merit is ``|K_hat - K|_F / |K|_F``.
 
-The test runs the first four systems (``system_seed`` 0-3, not chosen for the outcome). Over
-``system_seed`` 0-9 (``python tests/objectives/test_ground_truth.py``, data seed 0) the
-relative errors were: BC 0.28-0.70; ResiduIL 0.73-2.8 x BC and DoubIL 0.76-2.7 x BC (the
-invalid lag-1 instrument: worse than BC on 7 of 10 systems); C2L* 0.16-0.57 x BC; C2L
-0.13-0.65 x BC (mean 0.32), within 0.8-1.3x of C2L* on every system. C2L's rollouts of
-``resample_from_iv``'s default action model (BC mean plus instrument-centred residual blocks)
-give the demonstrations' ``P(s_t | s_{t-2})``; rolling out the BC policy alone (the former
-default) missed the persisting confounders and was 0.13-2.0 x BC (worse than BC on systems 0
-and 9).
+The test runs the first four systems (``system_seed`` 0-3, not chosen for the outcome) with full-batch
+solvers. The same comparison with the main job's own settings, on 10 systems and two dataset sizes, is
+``benchmarks/bench_linear_systems.py``; its tables are in RESULTS.md.
 """
 from __future__ import annotations
 
-import time
 import warnings
 
 import pytest
@@ -86,40 +79,35 @@ def gain_error(actor, gain) -> float:
     return float((-actor.module.weight.detach() - gain).norm() / gain.norm())
 
 
-def run_methods(system_seed: int, *, num_samples: int = 4, policy_only: bool = False):
-    """Relative gain errors of BC, ResiduIL, C2L*, DoubIL and C2L on one system, and their wall times."""
+def run_methods(system_seed: int, *, num_samples: int = 4):
+    """Relative gain errors of BC, ResiduIL, C2L*, DoubIL and C2L on one system."""
     data, gain = demonstrations(system_seed)
-    errors, seconds = {}, {}
-    start = time.perf_counter()
+    errors = {}
     bc = linear_actor()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # torchrl's BCLoss
         bc_loss = BCLoss(bc, loss_function="l2")
     solve(bc_loss, bc.parameters(), data)  # masked by ("collector", "mask")
-    errors["BC"], seconds["BC"] = gain_error(bc, gain), time.perf_counter() - start
+    errors["BC"] = gain_error(bc, gain)
     for name, lag in (("ResiduIL", 1), ("C2L*", VALID_LAG)):
-        start = time.perf_counter()
         annotated = IVFinder(lag=lag)(data.clone())
         actor, discriminator = linear_actor(), nn.Linear(3, 2)
         play(MinimaxIVLoss(actor, discriminator, discriminator_penalty=0.0), actor, discriminator, annotated)
-        errors[name], seconds[name] = gain_error(actor, gain), time.perf_counter() - start
+        errors[name] = gain_error(actor, gain)
     rollout_env = make_env("Linear", batch_size=[4096], system_seed=system_seed)
-    variants = [("DoubIL", 1, "residual_blocks"), ("C2L", VALID_LAG, "residual_blocks")]
-    if policy_only:
-        variants.append(("C2L (BC rollouts)", VALID_LAG, "policy"))
-    for name, lag, model in variants:
-        start = time.perf_counter()
+    for name, lag in (("DoubIL", 1), ("C2L", VALID_LAG)):
         annotated = IVFinder(lag=lag)(data.clone())
-        annotated = resample_from_iv(rollout_env, bc, annotated, num_samples=num_samples, seed=0, action_model=model)
+        annotated = resample_from_iv(rollout_env, bc, annotated, num_samples=num_samples, seed=0,
+                                     action_model="residual_blocks")
         actor = linear_actor()
         solve(ResamplingIVLoss(actor, double_sample=True), actor.parameters(), annotated)
-        errors[name], seconds[name] = gain_error(actor, gain), time.perf_counter() - start
-    return errors, seconds
+        errors[name] = gain_error(actor, gain)
+    return errors
 
 
 @pytest.fixture(scope="module")
 def errors_per_system():
-    return {s: run_methods(s)[0] for s in TESTED_SYSTEMS}
+    return {s: run_methods(s) for s in TESTED_SYSTEMS}
 
 
 def test_iv_methods_with_the_valid_lag_recover_the_lqr_gain_on_every_system(errors_per_system):
@@ -142,11 +130,3 @@ def test_lag_one_baselines_keep_the_confounding_bias_on_every_system(errors_per_
             assert errors[name] >= 0.7 * errors["BC"], (system, errors)
             assert errors[name] >= 1.5 * max(errors["C2L*"], errors["C2L"]), (system, errors)
 
-
-if __name__ == "__main__":  # the figures quoted in the module docstring
-    torch.set_num_threads(1)
-    for system in range(10):
-        errs, secs = run_methods(system, policy_only=True)
-        ratios = {k: round(v / errs["BC"], 2) for k, v in errs.items() if k != "BC"}
-        print(system, {k: round(v, 3) for k, v in errs.items()}, "x BC:", ratios,
-              "seconds:", {k: round(v, 1) for k, v in secs.items()}, flush=True)
