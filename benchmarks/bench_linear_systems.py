@@ -22,6 +22,11 @@ policy at lr 1e-2 decayed linearly to 0 (lr 3e-3 left the weak-instrument direct
 * ``dml_il_deepiv``: the cross-fitted DeepIV loss ``|a - mean_m pi(h~)|^2`` (``M = 8``, U-statistic);
 * ``dml_il_orthogonal``: the orthogonal (one-step corrected) score of :class:`~c2l_rl.objectives.dml.DMLIVLoss`.
 
+``c2l_exact`` is C2L's double-sample objective on the very draws C2L trains on (same rollout policy, seed and
+action model), minimised in closed form: for a linear policy ``pi(s) = W s + b`` and ``x_j = (s~_j, 1)`` it is
+``[W b] = E[a (x_1 + x_2)^T] (E[x_1 x_2^T + x_2 x_1^T])^{-1}``. Where C2L's error is the exact minimiser's, the
+error is the estimator's (weak instruments, few draws), not the optimiser's.
+
 A consistent estimator's error shrinks as ``N`` grows (about ``1/2`` from 20 to 80 trajectories, as
 ``1/sqrt(N)``); a biased one's levels off. The report shows both sizes paired per system, and each method
 against BC, C2L* and C2L.
@@ -49,21 +54,27 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
+from tensordict.nn import TensorDictModule
+from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # python benchmarks/bench_linear_systems.py: import the recipes package
     sys.path.insert(0, str(ROOT))
 
-from c2l_rl import collect_demonstrations, load_expert, make_env  # noqa: E402
+from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv  # noqa: E402
 from c2l_rl.aggregate import mean_std, paired_difference  # noqa: E402
+from c2l_rl.data.resampling import RolloutEnvFactory  # noqa: E402
 from c2l_rl.provenance import BENCHMARK_CODE, code_version  # noqa: E402
 from c2l_rl.training.dml import train_dml_il  # noqa: E402
-from c2l_rl.training.methods import linear_gain_error, method_lag, train_policy  # noqa: E402
+from c2l_rl.training.loop import frozen_copy  # noqa: E402
+from c2l_rl.training.methods import linear_gain_error, method_lag, resolve_config, train_policy  # noqa: E402
 from recipes import utils  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "linear_systems.jsonl"
 BLOCK_SOURCE = "bench_linear_systems"
 TRAIN_METHODS = ("bc", "doubil", "residuil", "c2l", "c2l_star")
+#: C2L's objective solved exactly (module docstring): tells optimisation error from estimation error.
+EXACT_METHODS = ("c2l_exact",)
 DML_NUISANCE = {"hidden_sizes": [], "steps": 1000, "lr": 1e-2, "batch_size": 256}
 DML_VARIANTS = {
     "dml_il": {"score": "dml", "num_samples": 8, "unbiased": True},
@@ -71,10 +82,10 @@ DML_VARIANTS = {
     "dml_il_deepiv": {"score": "deepiv", "num_samples": 8, "unbiased": True},
     "dml_il_orthogonal": {"score": "orthogonal", "num_samples": 8, "unbiased": True},
 }
-METHODS = (*TRAIN_METHODS, *DML_VARIANTS)
-DEFAULT_METHODS = (*TRAIN_METHODS, "dml_il")
+METHODS = (*TRAIN_METHODS, *EXACT_METHODS, *DML_VARIANTS)
+DEFAULT_METHODS = (*TRAIN_METHODS, *EXACT_METHODS, "dml_il")
 LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*",
-          "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
+          "c2l_exact": "C2L, exact minimiser", "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
           "dml_il_orthogonal": "DML-IL (orthogonal)"}
 #: The methods every other one is compared with in the report.
 REFERENCES = ("bc", "c2l_star", "c2l")
@@ -101,6 +112,33 @@ def dml_config(cfg: dict, variant: str) -> dict:
     train = dict(cfg["train"], lr=1e-2, lr_schedule="linear")
     dml = dict(DML_VARIANTS[variant], folds=5, mixture_components=5, history=1, nuisance=DML_NUISANCE)
     return {"actor": cfg["actor"], "train": train, "dml": dml}
+
+
+def c2l_exact_minimiser(data, bc_policy, cfg: dict, system: int, *, lag: int, seed: int) -> TensorDictModule:
+    """A linear actor at the exact minimiser of C2L's double-sample loss on the draws C2L trains on."""
+    rs = resolve_config(cfg)["resampling"]  # the keys train_policy fills in, as it does for C2L
+    if rs["num_samples"] < 2:
+        raise ValueError(f"the double-sample objective needs resampling.num_samples >= 2, got {rs['num_samples']}.")
+    annotated = resample_from_iv(
+        RolloutEnvFactory("Linear", {"system_seed": system}), frozen_copy(bc_policy), IVFinder(lag=lag)(data.clone()),
+        num_samples=rs["num_samples"], seed=seed, batch_size=rs["batch_size"],
+        memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"])
+    usable = annotated["iv_mask"] & annotated["collector", "mask"]
+    actions = annotated["action"][usable].double()
+    draws = annotated["resampled_observation"][usable].double()  # [n, S, ds]
+    x = torch.cat([draws, torch.ones(*draws.shape[:2], 1, dtype=draws.dtype)], -1)
+    cross, target = 0.0, 0.0
+    for i in range(x.shape[1]):  # the U-statistic over ordered pairs of distinct draws
+        for j in range(x.shape[1]):
+            if i != j:
+                cross = cross + x[:, i].T @ x[:, j]
+                target = target + actions.T @ x[:, j]
+    theta = torch.linalg.solve(cross.T, target.T).T  # theta @ cross = target
+    actor = nn.Linear(draws.shape[-1], actions.shape[-1])
+    with torch.no_grad():
+        actor.weight.copy_(theta[:, :-1])
+        actor.bias.copy_(theta[:, -1])
+    return TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
 
 
 def settings_hash(cfg: dict, max_steps: int, data_seed: int, train_seed: int, collected: int) -> str:
@@ -141,7 +179,13 @@ def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, 
     for n, method in todo:  # BC first per N: its policy is the others' rollout policy / warm start, as in the main job
         subset = data[:n].clone()
         start = time.perf_counter()
-        if method in DML_VARIANTS:
+        if method in EXACT_METHODS:
+            if n not in bc_policies:
+                bc_policies[n], _ = train_policy("bc", subset, lag=None, env_name="Linear", cfg=cfg, seed=args.seed,
+                                                 progress=False)
+            actor = c2l_exact_minimiser(subset, bc_policies[n], cfg, system, lag=valid_lag, seed=args.seed)
+            lag = valid_lag
+        elif method in DML_VARIANTS:
             actor, _ = train_dml_il(subset, lag=valid_lag, cfg=dml_config(cfg, method), seed=args.seed,
                                     progress=False)
             lag = valid_lag
