@@ -26,8 +26,8 @@ fold ``j`` are fitted on the other folds and frozen, and the policy loss of a st
 ``unbiased=True`` replaces each ``|y - pi_bar|^2`` by its U-statistic over distinct sample pairs,
 ``|y - pi_bar|^2 - Var_m[pi(h~^m)] / M`` (needs ``M >= 2``). The plain square (``unbiased=False``, the
 papers' estimator) is biased upward by ``Var_F[pi(h) | z] / M``, a penalty that shrinks the policy like
-errors-in-variables: on 10 random ``Linear`` systems (``benchmarks/bench_dml_linear.py``) ``M = 1`` with the plain
-square has mean gain error 0.59 against 0.27 for ``M = 8`` with the U-statistic.
+errors-in-variables (``benchmarks/bench_linear_systems.py --methods dml_il dml_il_m1`` measures the two on
+random ``Linear`` systems; the numbers are in RESULTS.md).
 
 Folds are assigned per trajectory (:func:`assign_folds`), never per step: neighbouring steps share
 confounders, and a fold's nuisances must not have seen them.
