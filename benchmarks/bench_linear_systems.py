@@ -23,8 +23,8 @@ policy at lr 1e-2 decayed linearly to 0 (lr 3e-3 left the weak-instrument direct
 * ``dml_il_orthogonal``: the orthogonal (one-step corrected) score of :class:`~c2l_rl.objectives.dml.DMLIVLoss`.
 
 ``c2l_exact`` is C2L's double-sample objective on the very draws C2L trains on (same rollout policy, seed and
-action model), minimised in closed form: for a linear policy ``pi(s) = W s + b`` and ``x_j = (s~_j, 1)`` it is
-``[W b] = E[a (x_1 + x_2)^T] (E[x_1 x_2^T + x_2 x_1^T])^{-1}``. Where C2L's error is the exact minimiser's, the
+action model), minimised in closed form (:func:`double_sample_minimiser`): for a linear policy
+``pi(s) = W s + b`` and two draws ``x_j = (s~_j, 1)`` it is ``[W b] = E[a (x_1 + x_2)^T] (E[x_1 x_2^T + x_2 x_1^T])^{-1}``. Where C2L's error is the exact minimiser's, the
 error is the estimator's (weak instruments, few draws), not the optimiser's.
 
 A consistent estimator's error shrinks as ``N`` grows (about ``1/2`` from 20 to 80 trajectories, as
@@ -47,6 +47,8 @@ import argparse
 import hashlib
 import json
 import logging
+import math
+import statistics
 import sys
 import time
 import warnings
@@ -123,17 +125,30 @@ def c2l_exact_minimiser(data, bc_policy, cfg: dict, system: int, *, lag: int, se
         RolloutEnvFactory("Linear", {"system_seed": system}), frozen_copy(bc_policy), IVFinder(lag=lag)(data.clone()),
         num_samples=rs["num_samples"], seed=seed, batch_size=rs["batch_size"],
         memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"])
+    return double_sample_minimiser(annotated)
+
+
+def double_sample_minimiser(annotated) -> TensorDictModule:
+    """The linear actor that minimises :class:`~c2l_rl.ResamplingIVLoss`'s double-sample loss on ``annotated``.
+
+    ``annotated`` holds ``action``, ``resampled_observation`` ``[N, T, S, ds]`` (``S >= 2``), ``iv_mask`` and
+    ``("collector", "mask")``. The loss multiplies the mean residuals of the two halves of the draws; with
+    ``x_A``, ``x_B`` the halves' mean ``(s~, 1)`` it is quadratic in ``theta = [W b]``, and its minimiser solves
+    ``theta sum (x_A x_B^T + x_B x_A^T) = sum a (x_A + x_B)^T`` over the usable steps.
+    """
     usable = annotated["iv_mask"] & annotated["collector", "mask"]
+    draws = annotated["resampled_observation"]
+    if draws.shape[-2] < 2 or not bool(usable.any()):
+        raise ValueError("need at least 2 draws per step and one usable step.")
     actions = annotated["action"][usable].double()
-    draws = annotated["resampled_observation"][usable].double()  # [n, S, ds]
-    x = torch.cat([draws, torch.ones(*draws.shape[:2], 1, dtype=draws.dtype)], -1)
-    cross, target = 0.0, 0.0
-    for i in range(x.shape[1]):  # the U-statistic over ordered pairs of distinct draws
-        for j in range(x.shape[1]):
-            if i != j:
-                cross = cross + x[:, i].T @ x[:, j]
-                target = target + actions.T @ x[:, j]
-    theta = torch.linalg.solve(cross.T, target.T).T  # theta @ cross = target
+    draws = draws[usable].double()  # [n, S, ds]
+    half = draws.shape[1] // 2  # the halves of ResamplingIVLoss
+    ones = torch.ones(len(draws), 1, dtype=draws.dtype)
+    x_a = torch.cat([draws[:, :half].mean(1), ones], -1)
+    x_b = torch.cat([draws[:, half:].mean(1), ones], -1)
+    cross = x_a.T @ x_b + x_b.T @ x_a
+    target = actions.T @ (x_a + x_b)
+    theta = torch.linalg.solve(cross, target.T).T  # theta @ cross = target; cross is symmetric
     actor = nn.Linear(draws.shape[-1], actions.shape[-1])
     with torch.no_grad():
         actor.weight.copy_(theta[:, :-1])
@@ -240,8 +255,9 @@ def comparison_block(rows: list[dict]) -> str:
         systems = sorted({s for (m, size), errs in cells.items() if size == n for s in errs})
         lines += [f"\n**N = {n} trajectories, {len(systems)} systems** (gain error `|K_hat − K|_F / |K|_F`; "
                   "vs X: systems won, mean reduction X − method [95% CI])\n",
-                  "| method | lag | gain error, mean ± std | " + " | ".join(f"vs {LABELS[r]}" for r in refs) + " |",
-                  "|---|---|---|" + "---|" * len(refs)]
+                  "| method | lag | gain error, mean ± std | median | "
+                  + " | ".join(f"vs {LABELS[r]}" for r in refs) + " |",
+                  "|---|---|---|---|" + "---|" * len(refs)]
         for method in methods:
             errors = cells.get((method, n))
             if not errors:
@@ -251,6 +267,7 @@ def comparison_block(rows: list[dict]) -> str:
             mean, std = mean_std(list(errors.values()))
             compared = ["–" if ref == method else _paired(errors, cells.get((ref, n), {})) for ref in refs]
             lines.append(f"| {LABELS[method]} | {', '.join(lags)} | {mean:.3f} ± {std:.3f} | "
+                         f"{statistics.median(errors.values()):.3f} | "
                          + " | ".join(compared) + " |")
     return "\n".join(lines).lstrip("\n") + "\n"
 
@@ -258,8 +275,9 @@ def comparison_block(rows: list[dict]) -> str:
 def consistency_block(rows: list[dict]) -> str:
     """Markdown: each method's error at the smallest and largest N, paired per system, and their ratio.
 
-    ``ratio`` is the mean over systems of ``error(N_max) / error(N_min)``; ``systems improved`` counts the
-    systems whose error fell. A consistent estimator's ratio is near ``sqrt(N_min / N_max)``.
+    ``ratio`` is the median over systems of ``error(N_max) / error(N_min)`` (a weakly identified system's IV
+    estimate has heavy tails, so a mean would be one system's); ``systems improved`` counts the systems whose
+    error fell. A consistent estimator's ratio is near ``sqrt(N_min / N_max)``.
     """
     ns = sorted({r["num_trajectories"] for r in rows})
     if len(ns) < 2:
@@ -267,7 +285,7 @@ def consistency_block(rows: list[dict]) -> str:
     small, large = ns[0], ns[-1]
     cells = _by_cell(rows)
     lines = [f"**From N = {small} to N = {large}** (`1/sqrt(N)` gives a ratio of {(small / large) ** 0.5:.2f})\n",
-             f"| method | error at N = {small} | error at N = {large} | mean ratio | systems improved |",
+             f"| method | mean error at N = {small} | mean error at N = {large} | median ratio | systems improved |",
              "|---|---|---|---|---|"]
     for method in METHODS:
         a, b = cells.get((method, small), {}), cells.get((method, large), {})
@@ -275,7 +293,7 @@ def consistency_block(rows: list[dict]) -> str:
         if not systems:
             continue
         ratios = [b[s] / a[s] for s in systems if a[s] > 0]
-        ratio, _ = mean_std(ratios)
+        ratio = statistics.median(ratios) if ratios else math.nan
         lines.append(f"| {LABELS[method]} | {mean_std([a[s] for s in systems])[0]:.3f} | "
                      f"{mean_std([b[s] for s in systems])[0]:.3f} | {ratio:.2f} | "
                      f"{sum(b[s] < a[s] for s in systems)}/{len(systems)} |")

@@ -1,0 +1,61 @@
+"""``benchmarks/bench_linear_systems.py``: its closed-form C2L is the minimiser of C2L's loss, its tables read the rows."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from benchmarks import bench_linear_systems as bench
+from c2l_rl import ResamplingIVLoss
+
+
+def annotated_draws(n=6, t=40, samples=3, ds=3, da=2, seed=0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    centre = torch.randn(n, t, 1, ds, generator=g)  # E[s~ | z]: what the draws share
+    draws = centre + 0.3 * torch.randn(n, t, samples, ds, generator=g)
+    gain = torch.randn(da, ds, generator=g)
+    action = draws.mean(-2) @ gain.T + 0.3 * torch.randn(n, t, da, generator=g)
+    mask = torch.ones(n, t, dtype=torch.bool)
+    iv_mask = mask.clone()
+    iv_mask[:, :2] = False  # the first k steps have no instrument
+    return TensorDict({"action": action, "resampled_observation": draws, "iv_mask": iv_mask,
+                       "observation": draws[..., 0, :], ("collector", "mask"): mask}, batch_size=[n, t])
+
+
+def test_double_sample_minimiser_zeroes_the_loss_gradient():
+    data = annotated_draws()
+    actor = bench.double_sample_minimiser(data)
+    loss = ResamplingIVLoss(actor, estimator="double_sample")
+    value = loss(data)["loss_actor"]
+    grads = torch.autograd.grad(value, list(actor.parameters()))
+    assert max(float(g.abs().max()) for g in grads) < 1e-4
+    with torch.no_grad():  # the draws share their centre, so the stationary point is a minimum
+        actor.module.weight.add_(0.05)
+        assert float(loss(data)["loss_actor"]) > float(value)
+
+
+def test_double_sample_minimiser_needs_two_draws():
+    with pytest.raises(ValueError, match="at least 2 draws"):
+        bench.double_sample_minimiser(annotated_draws(samples=1))
+
+
+def rows():
+    out = []
+    for system in range(4):
+        for n in (20, 80):
+            for method, error in (("bc", 2.0 + system), ("c2l", 1.0 / n + 0.1 * system)):
+                out.append({"system_seed": system, "num_trajectories": n, "method": method,
+                            "lag": None if method == "bc" else 2, "gain_error": error})
+    return out
+
+
+def test_tables_pair_the_systems():
+    table = bench.comparison_block(rows())
+    c2l_line = next(line for line in table.splitlines() if line.startswith("| C2L |") and "4/4" in line)
+    assert "| 2 |" in c2l_line  # the lag, then C2L beats BC on every system
+    consistency = bench.consistency_block(rows())
+    bc_line, c2l_line = (next(line for line in consistency.splitlines() if line.startswith(f"| {m} |"))
+                         for m in ("BC", "C2L"))
+    assert bc_line.split("|")[-2].strip() == "0/4"  # BC's error does not fall
+    assert c2l_line.split("|")[-2].strip() == "4/4"
+    assert bench.consistency_block([r for r in rows() if r["num_trajectories"] == 20]) == ""
