@@ -615,14 +615,17 @@ def wall_times(by_env: dict) -> str:
 DML_IL_RIVALS = ("bc", "residuil", "c2l_star")
 
 
+def _wins(method: dict[int, float], rival: dict[int, float], higher_is_better: bool) -> tuple[int, int]:
+    """``(wins, pairs)`` of ``method`` against ``rival`` over their common seeds; a tie is not a win."""
+    seeds = sorted(set(method) & set(rival))
+    sign = 1 if higher_is_better else -1
+    return sum(sign * (method[s] - rival[s]) > 0 for s in seeds), len(seeds)
+
+
 def _better_count(method: dict[int, float], rival: dict[int, float], higher_is_better: bool) -> str:
     """``wins/pairs`` of ``method`` against ``rival`` over their common seeds (``–`` without one)."""
-    seeds = sorted(set(method) & set(rival))
-    if not seeds:
-        return "–"
-    sign = 1 if higher_is_better else -1
-    wins = sum(sign * (method[s] - rival[s]) > 0 for s in seeds)
-    return f"{wins}/{len(seeds)}"
+    wins, pairs = _wins(method, rival, higher_is_better)
+    return f"{wins}/{pairs}" if pairs else "–"
 
 
 def dml_il_claims_table(by_env: dict, *, mse_key: str) -> str:
@@ -706,17 +709,9 @@ def c2l_claims_table(by_env: dict, *, mse_key: str, setting: str = "confounded")
                     if not mine:
                         continue
                     higher = metric in HIGHER_IS_BETTER
-                    counts, verdicts = [], []
-                    for rival in CLAIM_RIVALS:
-                        theirs = values.get((rival, n), {})
-                        seeds = sorted(set(mine) & set(theirs))
-                        if not seeds:
-                            counts.append("–")
-                            verdicts.append("open")
-                            continue
-                        wins = sum((mine[s] > theirs[s]) if higher else (mine[s] < theirs[s]) for s in seeds)
-                        counts.append(f"{wins}/{len(seeds)}")
-                        verdicts.append(claim_verdict(wins, len(seeds)))
+                    counts = [_better_count(mine, values.get((rival, n), {}), higher) for rival in CLAIM_RIVALS]
+                    verdicts = [claim_verdict(*_wins(mine, values.get((rival, n), {}), higher))
+                                for rival in CLAIM_RIVALS]
                     if all(c == "–" for c in counts):
                         continue
                     verdict = ("fails" if "fails" in verdicts else "holds" if set(verdicts) == {"holds"}
