@@ -27,6 +27,10 @@ action model), minimised in closed form (:func:`double_sample_minimiser`): for a
 ``pi(s) = W s + b`` and two draws ``x_j = (s~_j, 1)`` it is ``[W b] = E[a (x_1 + x_2)^T] (E[x_1 x_2^T + x_2 x_1^T])^{-1}``. Where C2L's error is the exact minimiser's, the
 error is the estimator's (weak instruments, few draws), not the optimiser's.
 
+``c2l_s8`` and ``c2l_exact_s8`` are the same two with ``resampling.num_samples = 8`` draws per step instead of the
+main job's 2: each half of the double-sample loss then averages 4 draws, which lowers the variance of the
+weakly identified directions. They measure whether more draws are the remedy where C2L's error stays high.
+
 A consistent estimator's error shrinks as ``N`` grows (about ``1/2`` from 20 to 80 trajectories, as
 ``1/sqrt(N)``); a biased one's levels off. The report shows both sizes paired per system, and each method
 against BC, C2L* and C2L.
@@ -34,6 +38,7 @@ against BC, C2L* and C2L.
 Usage::
 
     nice -n 5 python benchmarks/bench_linear_systems.py run        # 10 systems x N = 20, 80; resumable
+    python benchmarks/bench_linear_systems.py run --methods bc c2l_s8 c2l_exact_s8   # more draws per step
     python benchmarks/bench_linear_systems.py run --systems 0 1 --ns 20 --methods bc c2l
     python benchmarks/bench_linear_systems.py report --results-md RESULTS.md
 
@@ -84,10 +89,13 @@ DML_VARIANTS = {
     "dml_il_deepiv": {"score": "deepiv", "num_samples": 8, "unbiased": True},
     "dml_il_orthogonal": {"score": "orthogonal", "num_samples": 8, "unbiased": True},
 }
-METHODS = (*TRAIN_METHODS, *EXACT_METHODS, *DML_VARIANTS)
+#: C2L and its exact minimiser with more draws per step: ``{variant: (method, resampling.num_samples)}``.
+DRAW_VARIANTS = {"c2l_s8": ("c2l", 8), "c2l_exact_s8": ("c2l_exact", 8)}
+METHODS = (*TRAIN_METHODS, *EXACT_METHODS, *DRAW_VARIANTS, *DML_VARIANTS)
 DEFAULT_METHODS = (*TRAIN_METHODS, *EXACT_METHODS, "dml_il")
 LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*",
-          "c2l_exact": "C2L, exact minimiser", "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
+          "c2l_exact": "C2L, exact minimiser", "c2l_s8": "C2L (S = 8)", "c2l_exact_s8": "C2L, exact minimiser (S = 8)",
+          "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
           "dml_il_orthogonal": "DML-IL (orthogonal)"}
 #: The methods every other one is compared with in the report.
 REFERENCES = ("bc", "c2l_star", "c2l")
@@ -107,6 +115,18 @@ def main_job_config(overrides=()) -> dict:
     with initialize_config_dir(config_dir=str(utils.CONFIG_DIR), version_base=None):
         cfg = compose("c2l", overrides=["env=Linear", *overrides])
     return utils.to_dict(cfg)
+
+
+def with_num_samples(cfg: dict, num_samples: int) -> dict:
+    """``cfg`` with ``resampling.num_samples`` set to ``num_samples`` (a copy; ``cfg`` is left as it is).
+
+    Examples:
+        >>> with_num_samples({"resampling": {"num_samples": 2, "batch_size": 32}}, 8)["resampling"]
+        {'num_samples': 8, 'batch_size': 32}
+    """
+    if not isinstance(num_samples, int) or num_samples < 2:
+        raise ValueError(f"the double-sample objective needs num_samples >= 2, got {num_samples!r}.")
+    return dict(cfg, resampling=dict(cfg["resampling"], num_samples=num_samples))
 
 
 def dml_config(cfg: dict, variant: str) -> dict:
@@ -193,22 +213,24 @@ def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, 
     rows, bc_policies = [], {}
     for n, method in todo:  # BC first per N: its policy is the others' rollout policy / warm start, as in the main job
         subset = data[:n].clone()
+        base, draws = DRAW_VARIANTS.get(method, (method, None))
+        method_cfg = cfg if draws is None else with_num_samples(cfg, draws)
+        if base not in ("bc", *DML_VARIANTS) and n not in bc_policies:  # one BC per N, when its row was done before
+            bc_policies[n], _ = train_policy("bc", subset, lag=None, env_name="Linear", cfg=cfg, seed=args.seed,
+                                             progress=False)
         start = time.perf_counter()
-        if method in EXACT_METHODS:
-            if n not in bc_policies:
-                bc_policies[n], _ = train_policy("bc", subset, lag=None, env_name="Linear", cfg=cfg, seed=args.seed,
-                                                 progress=False)
-            actor = c2l_exact_minimiser(subset, bc_policies[n], cfg, system, lag=valid_lag, seed=args.seed)
+        if base in EXACT_METHODS:
+            actor = c2l_exact_minimiser(subset, bc_policies[n], method_cfg, system, lag=valid_lag, seed=args.seed)
             lag = valid_lag
         elif method in DML_VARIANTS:
             actor, _ = train_dml_il(subset, lag=valid_lag, cfg=dml_config(cfg, method), seed=args.seed,
                                     progress=False)
             lag = valid_lag
         else:
-            actor, _ = train_policy(method, subset, lag=valid_lag, env_name="Linear", cfg=cfg, seed=args.seed,
+            actor, _ = train_policy(base, subset, lag=valid_lag, env_name="Linear", cfg=method_cfg, seed=args.seed,
                                     env_kwargs={"system_seed": system}, bc_policy=bc_policies.get(n),
                                     progress=False)
-            lag = method_lag(method, valid_lag)
+            lag = method_lag(base, valid_lag)
             if method == "bc":
                 bc_policies[n] = actor
         row = {"system_seed": system, "num_trajectories": n, "method": method, "lag": lag,

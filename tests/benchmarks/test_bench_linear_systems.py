@@ -59,3 +59,29 @@ def test_tables_pair_the_systems():
     assert bc_line.split("|")[-2].strip() == "0/4"  # BC's error does not fall
     assert c2l_line.split("|")[-2].strip() == "4/4"
     assert bench.consistency_block([r for r in rows() if r["num_trajectories"] == 20]) == ""
+
+
+def test_with_num_samples_copies_the_config_and_validates():
+    cfg = {"resampling": {"num_samples": 2, "batch_size": 32}, "train": {"steps": 10}}
+    assert bench.with_num_samples(cfg, 8)["resampling"] == {"num_samples": 8, "batch_size": 32}
+    assert cfg["resampling"]["num_samples"] == 2
+    with pytest.raises(ValueError, match="num_samples >= 2"):
+        bench.with_num_samples(cfg, 1)
+
+
+def test_draw_variant_rows_record_their_own_method(tmp_path, monkeypatch):
+    out, draws = tmp_path / "rows.jsonl", []
+    minimiser = bench.double_sample_minimiser
+
+    def recording(annotated):
+        draws.append(annotated["resampled_observation"].shape[-2])
+        return minimiser(annotated)
+
+    monkeypatch.setattr(bench, "double_sample_minimiser", recording)
+    bench.main(["run", "--systems", "0", "1", "--ns", "3", "--max-steps", "15", "--methods", "c2l_exact_s8",
+                "--override", "train.steps=20", "--out", str(out)])
+    rows = bench.read_rows(out)
+    assert draws == [8, 8]  # the variant's draws per step, not the main job's 2
+    assert [(r["system_seed"], r["method"], r["lag"]) for r in rows] == [(0, "c2l_exact_s8", 2), (1, "c2l_exact_s8", 2)]
+    assert all(r["gain_error"] >= 0 for r in rows)
+    assert "C2L, exact minimiser (S = 8)" in bench.comparison_block(rows)
