@@ -9,7 +9,7 @@ TorchRL-native building blocks:
   TensorDicts with the instrument ``s_{t-k}``);
 * data: :func:`collect_demonstrations`, :func:`save_demonstrations`, :func:`load_demonstrations`,
   :func:`resample_from_iv`;
-* stats (Stage I): :func:`hsic_test`, :func:`find_valid_iv`;
+* stats (Stage I): :func:`hsic_test`, :func:`find_valid_iv`, :func:`instrument_strength`;
 * objectives (Stage II): :class:`MinimaxIVLoss` (C2L*, ResiduIL), :class:`ResamplingIVLoss` (C2L, DoubIL);
 * optim: :class:`OptimisticAdam`;
 * experts and evaluation: :func:`load_expert`, :func:`evaluate_policy` (with
@@ -76,6 +76,8 @@ _EXPORTS: dict[str, str] = {
     "find_valid_iv": "c2l_rl.stats.ab_criterion",
     "IVSearchResult": "c2l_rl.stats.results",
     "CrossFittedIV": "c2l_rl.stats.nonlinear_iv",
+    "instrument_strength": "c2l_rl.stats.instrument_strength",
+    "InstrumentStrength": "c2l_rl.stats.instrument_strength",
     "LagTest": "c2l_rl.stats.results",
     "TestOutcome": "c2l_rl.stats.results",
     # objectives (Stage II)

@@ -153,19 +153,34 @@ def _finite_parameters(module: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in module.parameters())
 
 
+def cell_dataset_spec(cfg: dict) -> sweep_cells.DatasetSpec:
+    """The cached dataset a cell reads its first ``num_trajectories`` trajectories from."""
+    scale = float(cfg["scale"])
+    return sweep_cells.dataset_spec(cfg, duration=int(cfg["duration"]), distribution=cfg["distribution"],
+                                    scale=scale * float(cfg["confounder_factor"]), seed=int(cfg["seed"]),
+                                    action_noise_scale=scale * float(cfg["action_noise_factor"]))
+
+
+def cell_demonstrations(cfg: dict):
+    """The demonstrations of a cell: ``(spec, data, path, collect_s)``.
+
+    ``spec`` is the seed's cached dataset (:func:`cell_dataset_spec`, collected under ``data_root`` on first
+    use), ``data`` its first ``num_trajectories`` trajectories in RAM, ``path`` the cache directory and
+    ``collect_s`` the seconds spent collecting (0 from the cache).
+    """
+    spec = cell_dataset_spec(cfg)
+    dataset, path, collect_s = sweep_cells.get_demonstrations(spec, sweep_cells.absolute(cfg["data_root"]),
+                                                              progress=cfg["progress"])
+    return spec, sweep_cells.first_trajectories(dataset, int(cfg["num_trajectories"])), path, collect_s
+
+
 def learn_and_evaluate(cfg: dict) -> dict:
     """Trains the cell's method and evaluates it; returns the measured entries of its row."""
     method = cfg["method"]
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}.")
     seed = int(cfg["seed"])
-    scale = float(cfg["scale"])
-    spec = sweep_cells.dataset_spec(cfg, duration=int(cfg["duration"]), distribution=cfg["distribution"],
-                                    scale=scale * float(cfg["confounder_factor"]), seed=seed,
-                                    action_noise_scale=scale * float(cfg["action_noise_factor"]))
-    dataset, path, collect_s = sweep_cells.get_demonstrations(spec, sweep_cells.absolute(cfg["data_root"]),
-                                                              progress=cfg["progress"])
-    data = sweep_cells.first_trajectories(dataset, int(cfg["num_trajectories"]))
+    spec, data, path, collect_s = cell_demonstrations(cfg)
     row = {"dataset": spec.key, "collect_s": collect_s, "confounding": spec.confounding,
            "num_steps": int(data.get(("collector", "mask")).sum())}
 
