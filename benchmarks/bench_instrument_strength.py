@@ -40,6 +40,7 @@ if str(ROOT) not in sys.path:  # python benchmarks/bench_instrument_strength.py:
     sys.path.insert(0, str(ROOT))
 
 from c2l_rl import instrument_strength  # noqa: E402
+from c2l_rl._markdown import report_blocks  # noqa: E402
 from c2l_rl.aggregate import mean_std  # noqa: E402
 from c2l_rl.provenance import BENCHMARK_CODE, code_version  # noqa: E402
 from c2l_rl.training.instruments import INSTRUMENTS, annotate_instrument, instrument_keys  # noqa: E402
@@ -155,15 +156,7 @@ def run(args) -> None:
 
 
 def report(args) -> None:
-    rows = read_rows(args.out)
-    for build in RESULTS_MD_BLOCKS.values():
-        print(build(rows))
-    if args.results_md:
-        from c2l_rl._markdown import splice_block
-
-        for name, build in RESULTS_MD_BLOCKS.items():
-            splice_block(Path(args.results_md), name, build(rows), source=BLOCK_SOURCE)
-        print(f"rebuilt the {BLOCK_SOURCE} blocks of {args.results_md}")
+    report_blocks(read_rows(args.out), RESULTS_MD_BLOCKS, source=BLOCK_SOURCE, results_md=args.results_md)
 
 
 def main(argv=None) -> None:

@@ -16,9 +16,10 @@ Examples:
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-__all__ = ["block_markers", "read_block", "splice_block"]
+__all__ = ["block_markers", "read_block", "report_blocks", "splice_block"]
 
 
 def block_markers(name: str, *, source: str) -> tuple[str, str]:
@@ -56,3 +57,19 @@ def splice_block(path: Path, name: str, content: str, *, source: str) -> None:
     head, rest = text.split(begin, 1)
     _, tail = rest.split(end, 1)
     Path(path).write_text(f"{head}{begin}\n{content.strip(chr(10))}\n{end}{tail}")
+
+
+def report_blocks(rows: Sequence, builders: Mapping[str, Callable[[Sequence], str]], *, source: str,
+                  results_md: Path | str | None = None) -> None:
+    """Prints every block ``builders[name](rows)``; with ``results_md``, also splices each into that file.
+
+    A benchmark's ``report`` mode: ``builders`` maps a block name to the function that makes its Markdown from
+    the benchmark's rows, ``source`` is the benchmark's block source (see :func:`splice_block`).
+    """
+    blocks = {name: build(rows) for name, build in builders.items()}
+    for content in blocks.values():
+        print(content)
+    if results_md:
+        for name, content in blocks.items():
+            splice_block(Path(results_md), name, content, source=source)
+        print(f"rebuilt the {source} blocks of {results_md}")
