@@ -7,21 +7,27 @@ cell config: ``setting=confounded``, the given profile, the first ``--n`` trajec
 dataset, collected under ``data_root`` if missing).
 
 For each (env, seed, lag ``k`` in ``--lags``, instrument) it records
-:func:`c2l_rl.instrument_strength` of ``x = s_t`` against ``z = s_{t-k}`` (``state``) or
+:func:`c2l_rl.training.instruments.lag_strength`, the strength of ``x = s_t`` against ``z = s_{t-k}`` (``state``) or
 ``(s_{t-k}, a_{t-k-1})`` (``state_action``, Stage I's candidate) over the usable steps: every canonical
 correlation, the weakest and the median, and the Cragg–Donald statistic. Nothing here uses an action
 label beyond the instrument itself, and no setting of any method is chosen from it.
+
+``linear-systems`` asks whether the diagnostic sees where the IV estimate fails: on the datasets of
+``benchmarks/bench_linear_systems.py`` (the same systems, sizes and seeds, collected again) it records the
+strength of ``s_{t-1}`` and of the valid lag's ``s_{t-k}`` per (system, N), and the report ranks the systems
+by it against every method's gain error there (Spearman's rank correlation over the systems).
 
 Usage::
 
     python benchmarks/bench_instrument_strength.py run --override data_root=/path/to/sweep/data
     python benchmarks/bench_instrument_strength.py run --envs Linear --seeds 0 1 2
+    python benchmarks/bench_instrument_strength.py linear-systems
     python benchmarks/bench_instrument_strength.py report --results-md RESULTS.md
 
-``run`` appends one JSON row per (env, seed, lag, instrument) to
-``benchmarks/results/instrument_strength.jsonl`` and skips those it has for the same settings and commit;
-``report`` prints the table and rebuilds the ``bench_instrument_strength`` block of a Markdown file
-(``tests/test_results_md.py`` checks it).
+``run`` and ``linear-systems`` append one JSON row per (env or system, seed or N, lag, instrument) to
+``benchmarks/results/instrument_strength.jsonl`` (``kind`` ``"t2"`` or ``"linear_systems"``) and skip those
+they have for the same settings and commit; ``report`` prints the tables and rebuilds the
+``bench_instrument_strength`` blocks of a Markdown file (``tests/test_results_md.py`` checks them).
 """
 from __future__ import annotations
 
@@ -34,21 +40,24 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
+from scipy import stats
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # python benchmarks/bench_instrument_strength.py: import the recipes package
     sys.path.insert(0, str(ROOT))
 
-from c2l_rl import instrument_strength  # noqa: E402
 from c2l_rl._markdown import report_blocks  # noqa: E402
 from c2l_rl.aggregate import mean_std  # noqa: E402
 from c2l_rl.provenance import BENCHMARK_CODE, code_version  # noqa: E402
-from c2l_rl.training.instruments import INSTRUMENTS, annotate_instrument, instrument_keys  # noqa: E402
+from c2l_rl.training.instruments import INSTRUMENTS, lag_strength  # noqa: E402
+from benchmarks import bench_linear_systems  # noqa: E402
 from recipes import sweep_cells, sweep_policy, utils  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "instrument_strength.jsonl"
 BLOCK_SOURCE = "bench_instrument_strength"
 DEFAULT_ENVS = ("HalfCheetahBullet", "AntBullet", "Linear")
+#: The Linear-systems methods whose gain error the report ranks against the instrument's strength.
+RANKED_METHODS = ("bc", "c2l", "c2l_exact", "c2l_s8", "c2l_star", "dml_il")
 
 
 def cell_config(env: str, seed: int, num_trajectories: int, profile: str, overrides=()) -> dict:
@@ -67,15 +76,12 @@ def cell_config(env: str, seed: int, num_trajectories: int, profile: str, overri
     return sweep_cells.resolve_job_config(cfg)
 
 
-def lag_rows(data, lags: list[int], duration: int) -> list[dict]:
+def lag_rows(data, lags: list[int], duration: int, instruments=INSTRUMENTS) -> list[dict]:
     """One row per (lag, instrument): the strength of ``z_k`` for ``s_t`` on ``data`` ([N, T] demonstrations)."""
     rows = []
     for lag in lags:
-        for instrument in INSTRUMENTS:
-            annotated = annotate_instrument(data.clone(), lag, instrument=instrument)
-            usable = annotated["iv_mask"] & annotated["collector", "mask"]
-            z = torch.cat([annotated[key][usable] for key in instrument_keys(instrument)], -1)
-            strength = instrument_strength(annotated["observation"][usable], z)
+        for instrument in instruments:
+            strength = lag_strength(data, lag, instrument=instrument)
             rows.append({"lag": lag, "instrument": instrument, "valid": lag >= duration - 1,
                          "weakest": strength.weakest, "median": strength.median,
                          "cragg_donald": strength.cragg_donald,
@@ -98,6 +104,7 @@ def strength_block(rows: list[dict]) -> str:
     ``mean ± std`` over the seeds; the Cragg–Donald column is the median over the seeds. A later row of the
     same (env, seed, lag, instrument) replaces an earlier one.
     """
+    rows = [r for r in rows if r.get("kind", "t2") == "t2"]
     if not rows:
         return ""
     cells: dict[tuple, dict[int, dict]] = {}
@@ -124,8 +131,56 @@ def strength_block(rows: list[dict]) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
+def linear_systems_block(rows: list[dict], gain_rows: list[dict] | None = None) -> str:
+    """Markdown: per Linear system, the instrument's strength next to each method's gain error, and their ranks.
+
+    ``gain_rows`` are ``benchmarks/bench_linear_systems.py``'s rows (its committed file by default); only those
+    on the same datasets (the same ``settings_hash``) are joined. Spearman's rank correlation is over the
+    systems, between the valid lag's weakest canonical correlation and the method's gain error at that N: a
+    negative value says that the weaker the instrument, the larger the error.
+    """
+    rows = [r for r in rows if r.get("kind") == "linear_systems"]
+    if not rows:
+        return ""
+    gain_rows = bench_linear_systems.read_rows() if gain_rows is None else gain_rows
+    hashes = {r["settings_hash"] for r in rows}
+    errors = bench_linear_systems.errors_by_cell([r for r in gain_rows if r.get("settings_hash") in hashes])
+    strength = {(r["system_seed"], r["num_trajectories"], r["lag"]): r for r in rows}
+    valid_lag = rows[0]["duration"] - 1
+    methods = [m for m in RANKED_METHODS if any(key[0] == m for key in errors)]
+    ns = sorted({n for (_, n, _) in strength})
+    big = ns[-1]
+    systems = sorted({s for (s, n, _) in strength if n == big})
+    lines = [f"**Per system at N = {big}** (weakest canonical correlation of `s_t` with `s_{{t-1}}` and with "
+             f"`s_{{t-{valid_lag}}}`, Cragg–Donald of `s_{{t-{valid_lag}}}`; gain error per method)\n",
+             f"| system | weakest, lag 1 | weakest, lag {valid_lag} | Cragg–Donald, lag {valid_lag} | "
+             + " | ".join(bench_linear_systems.LABELS[m] for m in methods) + " |",
+             "|---|---|---|---|" + "---|" * len(methods)]
+    for system in systems:
+        lag_1, valid = strength.get((system, big, 1)), strength[(system, big, valid_lag)]
+        cells = [f"{errors[(m, big)][system]:.3f}" if system in errors.get((m, big), {}) else "–" for m in methods]
+        lines.append(f"| {system} | {lag_1['weakest']:.3f} | {valid['weakest']:.3f} | {valid['cragg_donald']:.1f} | "
+                     + " | ".join(cells) + " |")
+    lines += ["", f"**Rank correlation over the systems** (Spearman, weakest canonical correlation at lag {valid_lag} "
+                  "against gain error; negative: a weaker instrument, a larger error)\n",
+              "| method | " + " | ".join(f"N = {n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
+    for method in methods:
+        cells = []
+        for n in ns:
+            paired = [(strength[(s, n, valid_lag)]["weakest"], errors[(method, n)][s])
+                      for s in sorted({s for (s, size, _) in strength if size == n})
+                      if s in errors.get((method, n), {})]
+            if len(paired) < 3:
+                cells.append("–")
+                continue
+            result = stats.spearmanr(*zip(*paired))
+            cells.append(f"{result.statistic:+.2f} (p = {result.pvalue:.2f}, {len(paired)} systems)")
+        lines.append(f"| {bench_linear_systems.LABELS[method]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 #: The RESULTS.md blocks ``report --results-md`` rebuilds (``<!-- BEGIN bench_instrument_strength: name -->``).
-RESULTS_MD_BLOCKS = {"strength per lag": strength_block}
+RESULTS_MD_BLOCKS = {"strength per lag": strength_block, "Linear systems": linear_systems_block}
 
 
 def run(args) -> None:
@@ -135,7 +190,7 @@ def run(args) -> None:
     code = code_version(BENCHMARK_CODE)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     done = {(r["env"], r["seed"], r["lag"], r["instrument"], r["settings_hash"], r["code"])
-            for r in read_rows(args.out)}
+            for r in read_rows(args.out) if r["kind"] == "t2"}
     for env in args.envs:
         for seed in args.seeds:
             cfg = cell_config(env, seed, args.n, args.profile, args.override)
@@ -147,12 +202,41 @@ def run(args) -> None:
             start = time.perf_counter()
             spec, data, _, _ = sweep_policy.cell_demonstrations(cfg)
             for row in lag_rows(data, lags, int(cfg["duration"])):
-                row = {"env": env, "seed": seed, "num_trajectories": args.n, "duration": int(cfg["duration"]),
-                       **row, "dataset": spec.key, "settings_hash": digest, "code": code}
+                row = {"kind": "t2", "env": env, "seed": seed, "num_trajectories": args.n,
+                       "duration": int(cfg["duration"]), **row, "dataset": spec.key, "settings_hash": digest,
+                       "code": code}
                 with open(args.out, "a") as f:
                     f.write(json.dumps(row) + "\n")
             print(f"{env} seed {seed}: lags {lags} in {time.perf_counter() - start:.1f} s", flush=True)
     print(strength_block(read_rows(args.out)))
+
+
+def run_linear_systems(args) -> None:
+    """The ``linear-systems`` mode (module docstring): strength rows on ``bench_linear_systems``'s datasets."""
+    torch.set_num_threads(1)
+    code = code_version(BENCHMARK_CODE)
+    cfg = bench_linear_systems.main_job_config(args.override)
+    lags = sorted({1, cfg["duration"] - 1})
+    ns, train_seed = list(bench_linear_systems.NS), 0  # the benchmark's defaults: its rows' settings hash
+    digest = bench_linear_systems.settings_hash(cfg, bench_linear_systems.MAX_STEPS, bench_linear_systems.DATA_SEED,
+                                                train_seed, max(ns))
+    done = {(r["system_seed"], r["num_trajectories"], r["lag"], r["settings_hash"], r["code"])
+            for r in read_rows(args.out) if r["kind"] == "linear_systems"}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    for system in args.systems:
+        if all((system, n, lag, digest, code) in done for n in ns for lag in lags):
+            continue
+        data, _ = bench_linear_systems.system_demonstrations(
+            system, cfg, num_trajectories=max(ns), max_steps=bench_linear_systems.MAX_STEPS,
+            seed=bench_linear_systems.DATA_SEED + system)
+        for n in ns:
+            for row in lag_rows(data[:n], lags, int(cfg["duration"]), instruments=("state",)):
+                row = {"kind": "linear_systems", "env": "Linear", "system_seed": system, "num_trajectories": n,
+                       "duration": int(cfg["duration"]), **row, "settings_hash": digest, "code": code}
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+        print(f"system {system}: done", flush=True)
+    print(linear_systems_block(read_rows(args.out)))
 
 
 def report(args) -> None:
@@ -161,17 +245,20 @@ def report(args) -> None:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("mode", choices=("run", "report"))
+    parser.add_argument("mode", choices=("run", "linear-systems", "report"))
     parser.add_argument("--envs", nargs="+", default=list(DEFAULT_ENVS))
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(5)))
+    parser.add_argument("--systems", type=int, nargs="+", default=list(bench_linear_systems.SYSTEMS),
+                        help="linear-systems: the Linear system seeds")
     parser.add_argument("--n", type=int, default=40, help="the first N trajectories of each seed's dataset")
     parser.add_argument("--lags", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--profile", default="full", help="the T2 sweep profile whose datasets are measured")
-    parser.add_argument("--override", nargs="*", default=[], help="Hydra overrides of the sweep's cell config")
+    parser.add_argument("--override", nargs="*", default=[],
+                        help="Hydra overrides: of the sweep's cell config (run), of the main job's (linear-systems)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--results-md", help="report: rebuild this file's bench_instrument_strength block")
     args = parser.parse_args(argv)
-    run(args) if args.mode == "run" else report(args)
+    {"run": run, "linear-systems": run_linear_systems, "report": report}[args.mode](args)
 
 
 if __name__ == "__main__":

@@ -98,6 +98,8 @@ LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", 
           "c2l_exact": "C2L, exact minimiser", "c2l_s8": "C2L (S = 8)", "c2l_exact_s8": "C2L, exact minimiser (S = 8)",
           "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
           "dml_il_orthogonal": "DML-IL (orthogonal)"}
+#: The default run: systems, dataset sizes, episode length and dataset seed base (``data_seed + system``).
+SYSTEMS, NS, MAX_STEPS, DATA_SEED = tuple(range(10)), (20, 80), 200, 1000
 #: The methods every other one is compared with in the report.
 REFERENCES = ("bc", "c2l_star", "c2l")
 
@@ -195,9 +197,26 @@ def read_rows(path: Path = RESULTS) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def confounding_of(cfg: dict) -> dict:
+    """The ``confounding=`` of :func:`c2l_rl.collect_demonstrations` in the main job's config ``cfg``."""
+    return {"duration": cfg["duration"], "distribution": cfg["distribution"], "scale": cfg["scale"]}
+
+
+def system_demonstrations(system: int, cfg: dict, *, num_trajectories: int, max_steps: int, seed: int):
+    """``(data, K)``: ``num_trajectories`` confounded demonstrations of Linear system ``system`` and its LQR gain.
+
+    The confounding is the main job's (:func:`confounding_of`); ``seed`` is the collection seed.
+    """
+    env = make_env("Linear", system_seed=system, batch_size=[num_trajectories], max_steps=max_steps)
+    data = collect_demonstrations(env, load_expert("Linear", system_seed=system), num_trajectories,
+                                  max_steps=max_steps, seed=seed, frames_per_batch=num_trajectories * max_steps,
+                                  confounding=confounding_of(cfg))
+    return data, env.base_env.expert_gain
+
+
 def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, done: set) -> list[dict]:
     """Rows of every (N, method) of one system that ``done`` lacks; appended to ``args.out`` as they finish."""
-    confounding = {"duration": cfg["duration"], "distribution": cfg["distribution"], "scale": cfg["scale"]}
+    confounding = confounding_of(cfg)
     valid_lag = cfg["duration"] - 1
     data_seed = args.data_seed + system
     code = code_version(BENCHMARK_CODE)
@@ -207,10 +226,8 @@ def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, 
     todo = [(n, m) for n in ns for m in methods if (system, n, m, digest, code) not in done]
     if not todo:
         return []
-    env = make_env("Linear", system_seed=system, batch_size=[n_max], max_steps=args.max_steps)
-    gain = env.base_env.expert_gain
-    data = collect_demonstrations(env, load_expert("Linear", system_seed=system), n_max, max_steps=args.max_steps,
-                                  seed=data_seed, frames_per_batch=n_max * args.max_steps, confounding=confounding)
+    data, gain = system_demonstrations(system, cfg, num_trajectories=n_max, max_steps=args.max_steps,
+                                       seed=data_seed)
     rows, bc_policies = [], {}
     for n, method in todo:  # BC first per N: its policy is the others' rollout policy / warm start, as in the main job
         subset = data[:n].clone()
@@ -245,7 +262,7 @@ def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, 
     return rows
 
 
-def _by_cell(rows: list[dict]) -> dict[tuple[str, int], dict[int, float]]:
+def errors_by_cell(rows: list[dict]) -> dict[tuple[str, int], dict[int, float]]:
     """``{(method, N): {system: gain error}}``; a later row of the same cell replaces an earlier one."""
     cells: dict[tuple[str, int], dict[int, float]] = {}
     for r in rows:
@@ -270,7 +287,7 @@ def comparison_block(rows: list[dict]) -> str:
     """
     if not rows:
         return ""
-    cells = _by_cell(rows)
+    cells = errors_by_cell(rows)
     methods = [m for m in METHODS if any(key[0] == m for key in cells)]
     refs = [r for r in REFERENCES if r in methods]
     lines = []
@@ -306,7 +323,7 @@ def consistency_block(rows: list[dict]) -> str:
     if len(ns) < 2:
         return ""
     small, large = ns[0], ns[-1]
-    cells = _by_cell(rows)
+    cells = errors_by_cell(rows)
     lines = [f"**From N = {small} to N = {large}** (`1/sqrt(N)` gives a ratio of {(small / large) ** 0.5:.2f})\n",
              f"| method | mean error at N = {small} | mean error at N = {large} | median ratio | systems improved |",
              "|---|---|---|---|---|"]
@@ -353,11 +370,11 @@ def report(args) -> None:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("mode", choices=("run", "report"))
-    parser.add_argument("--systems", type=int, nargs="+", default=list(range(10)))
-    parser.add_argument("--ns", type=int, nargs="+", default=[20, 80], help="trajectories per dataset")
+    parser.add_argument("--systems", type=int, nargs="+", default=list(SYSTEMS))
+    parser.add_argument("--ns", type=int, nargs="+", default=list(NS), help="trajectories per dataset")
     parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=METHODS)
-    parser.add_argument("--max-steps", type=int, default=200)
-    parser.add_argument("--data-seed", type=int, default=1000, help="dataset seed = data_seed + system_seed")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    parser.add_argument("--data-seed", type=int, default=DATA_SEED, help="dataset seed = data_seed + system_seed")
     parser.add_argument("--seed", type=int, default=0, help="training seed of every method")
     parser.add_argument("--override", nargs="*", default=[], help="Hydra overrides of the main job's config")
     parser.add_argument("--out", type=Path, default=RESULTS)

@@ -22,10 +22,11 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from c2l_rl.episodes import segment_episodes
+from c2l_rl.stats.instrument_strength import InstrumentStrength, instrument_strength
 from c2l_rl.transforms.iv import IVFinder
 from c2l_rl.validation import check_int
 
-__all__ = ["INSTRUMENTS", "annotate_instrument", "instrument_keys"]
+__all__ = ["INSTRUMENTS", "annotate_instrument", "instrument_keys", "lag_strength"]
 
 #: The Stage II instruments.
 INSTRUMENTS = ("state", "state_action")
@@ -81,3 +82,38 @@ def annotate_instrument(
     data.set(iv_action_key, iv_action.reshape(action.shape))
     data.set("iv_mask", data.get("iv_mask") & keep.reshape(data.batch_size))
     return data
+
+
+def lag_strength(data: TensorDictBase, lag: int, *, instrument: str = "state",
+                 observation_key: NestedKey = "observation") -> InstrumentStrength:
+    """How strong lag ``k``'s instrument is for the states ``s_t`` of demonstrations ``data``.
+
+    :func:`~c2l_rl.stats.instrument_strength.instrument_strength` of ``s_t`` against ``z = s_{t-k}``
+    (``instrument="state"``, what C2L's resampling conditions on) or ``(s_{t-k}, a_{t-k-1})``
+    (``"state_action"``), over the steps that have the instrument and are not padding. It reads no action
+    label beyond the instrument itself, so it can inform a choice without touching the evaluation.
+
+    Args:
+        data: ``[N, T]`` demonstrations (or flat, see :class:`~c2l_rl.IVFinder`); not modified.
+        lag: the instrument lag ``k >= 1``.
+
+    Keyword Args:
+        instrument: one of :data:`INSTRUMENTS`.
+        observation_key: the state ``s_t``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from c2l_rl.training.instruments import lag_strength
+        >>> g = torch.Generator().manual_seed(0)
+        >>> s = torch.zeros(4, 500, 1)
+        >>> for t in range(1, 500):  # s_t = 0.9 s_{t-1} + e_t: corr(s_t, s_{t-k}) = 0.9^k
+        ...     s[:, t] = 0.9 * s[:, t - 1] + torch.randn(4, 1, generator=g)
+        >>> data = TensorDict(observation=s, action=torch.zeros(4, 500, 1), batch_size=[4, 500])
+        >>> round(lag_strength(data, 2).weakest, 1)
+        0.8
+    """
+    annotated = annotate_instrument(data.clone(), lag, instrument=instrument)
+    usable = annotated.get("iv_mask") & annotated.get(("collector", "mask"), torch.ones_like(annotated.get("iv_mask")))
+    z = torch.cat([annotated.get(key)[usable] for key in instrument_keys(instrument)], -1)
+    return instrument_strength(annotated.get(observation_key)[usable], z)

@@ -40,3 +40,25 @@ def test_strength_block_averages_over_the_seeds():
     state_lag_3 = next(line for line in table.splitlines() if line.startswith("| state | 3 |"))
     assert "| yes | 3 |" in state_lag_3
     assert bench.strength_block([]) == ""
+
+
+def test_linear_systems_block_ranks_the_systems_by_strength():
+    strength, gains = [], []
+    for system, weakest in enumerate([0.6, 0.4, 0.2, 0.1]):
+        for n in (20, 80):
+            for lag in (1, 2):
+                strength.append({"kind": "linear_systems", "system_seed": system, "num_trajectories": n, "lag": lag,
+                                 "duration": 3, "weakest": weakest, "cragg_donald": 100 * weakest,
+                                 "settings_hash": "h"})
+            gains += [{"system_seed": system, "num_trajectories": n, "method": "c2l", "gain_error": 1 - weakest,
+                       "settings_hash": "h"},
+                      {"system_seed": system, "num_trajectories": n, "method": "bc", "gain_error": 2.0 + system % 2,
+                       "settings_hash": "h"},
+                      {"system_seed": system, "num_trajectories": n, "method": "c2l_star", "gain_error": 0.5,
+                       "settings_hash": "another dataset"}]
+    table = bench.linear_systems_block(strength, gains)
+    c2l = next(line for line in table.splitlines() if line.startswith("| C2L |"))
+    assert c2l.count("-1.00") == 2  # the weaker the instrument, the larger C2L's error, at both N
+    assert "C2L*" not in table  # rows of other datasets are not joined
+    assert "| 3 | 0.100 | 0.100 | 10.0 | 3.000 | 0.900 |" in table
+    assert bench.linear_systems_block([r for r in strength if r["kind"] == "t2"], gains) == ""

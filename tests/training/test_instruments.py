@@ -5,7 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from c2l_rl.training.instruments import annotate_instrument, instrument_keys
+from c2l_rl.stats.instrument_strength import instrument_strength
+from c2l_rl.training.instruments import annotate_instrument, instrument_keys, lag_strength
 from c2l_rl.training.networks import make_discriminator
 
 
@@ -42,3 +43,20 @@ def test_validation_and_discriminator_inputs():
     out = f(annotate_instrument(_data(), 1, instrument="state_action"))
     assert out["iv_critic"].shape == (2, 6, 1) and (out["iv_critic"] == 0).all()  # zero-initialised output layer
     assert any(p.abs().sum() > 0 for p in f.parameters())  # but not a dead network: hidden layers are random
+
+
+def test_lag_strength_uses_the_usable_steps_only():
+    g = torch.Generator().manual_seed(0)
+    states, actions = torch.randn(3, 50, 2, generator=g), torch.randn(3, 50, 1, generator=g)
+    mask = torch.ones(3, 50, dtype=torch.bool)
+    mask[2, 30:] = False
+    states[2, 30:] = 1e6  # padding: it would dominate every correlation if it were used
+    data = TensorDict({"observation": states, "action": actions, ("collector", "mask"): mask}, batch_size=[3, 50])
+    strength = lag_strength(data, 2, instrument="state_action")
+    x = torch.cat([states[i, 3:length] for i, length in enumerate((50, 50, 30))])
+    z = torch.cat([torch.cat([states[i, 1:length - 2], actions[i, :length - 3]], -1)
+                   for i, length in enumerate((50, 50, 30))])
+    expected = instrument_strength(x, z)
+    assert strength.num_rows == 47 + 47 + 27 and strength.num_instruments == 3
+    assert torch.allclose(strength.canonical_correlations, expected.canonical_correlations)
+    assert torch.equal(data["observation"], states)  # not modified
