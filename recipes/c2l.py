@@ -18,7 +18,7 @@ import time
 import hydra
 import torch
 
-from c2l_rl import evaluate_policy, format_summary, load_expert, summarize_demonstrations
+from c2l_rl import evaluate_policy, format_summary, lag_strength, load_expert, summarize_demonstrations
 from c2l_rl._io import write_json_atomic
 from c2l_rl.training.methods import lag_source, linear_gain_error, method_lag, train_policy
 
@@ -29,6 +29,17 @@ else:  # python recipes/c2l.py: recipes/ is on sys.path
 
 #: Evaluation columns of the comparison table (all of ``PolicyEvaluation.as_dict()`` goes to the logger).
 TABLE_METRICS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "J", "J_std", "J_normalized")
+
+
+def instrument_strengths(data, lag: int | None) -> dict[int, dict[str, float]]:
+    """The strength of ``s_{t-1}`` (DoubIL's instrument) and of Stage I's ``s_{t-k}``; empty without a lag."""
+    if lag is None:
+        return {}
+    out = {}
+    for k in sorted({1, lag}):
+        strength = lag_strength(data, k)
+        out[k] = {"weakest": strength.weakest, "median": strength.median, "cragg_donald": strength.cragg_donald}
+    return out
 
 
 def run(cfg: dict) -> dict:
@@ -63,6 +74,12 @@ def run(cfg: dict) -> dict:
               f"(true nearest valid lag d-1 = {cfg['duration'] - 1})"
               + ("; the placebo check rejects, so do not trust this lag" if calibrated is False else ""))
         print(search)
+    strength = instrument_strengths(data, lag)
+    if strength:
+        print("\n== Instrument strength (canonical correlations of s_t with s_(t-k); a valid lag can still be weak)")
+        for k, values in strength.items():
+            print(f"   k = {k}{' (Stage I)' if k == lag else ''}: weakest {values['weakest']:.3f}, "
+                  f"median {values['median']:.3f}, Cragg-Donald {values['cragg_donald']:.1f}")
 
     # 3. Stage II: every requested method, then the evaluation against the clean expert.
     expert = load_expert(env_name, **env_kwargs)
@@ -95,7 +112,8 @@ def run(cfg: dict) -> dict:
     print(utils.format_table(rows))
     seconds = time.perf_counter() - start
     peak_mb = utils.peak_memory_mb()
-    record = {"command": utils.command_line(), "code": code, "lag": lag, "stage1_calibrated": calibrated, "rows": rows,
+    record = {"command": utils.command_line(), "code": code, "lag": lag, "stage1_calibrated": calibrated,
+              "iv_strength": {str(k): v for k, v in strength.items()}, "rows": rows,
               "wall_s": seconds, "peak_memory_mb": peak_mb, "config": cfg}
     write_json_atomic(log_dir / "results.json", utils.json_safe(record))
     print(f"\ntotal wall time {seconds:.1f} s, peak memory {peak_mb:.0f} MiB; logs and results.json in {log_dir}")

@@ -99,6 +99,8 @@ def test_main_job_on_linear_gives_finite_reproducible_rows(compose_config, tmp_p
     assert other_seed["rows"][0]["gain_error"] != first["rows"][0]["gain_error"]
     record = json.loads((first["log_dir"] / "results.json").read_text())
     assert record["rows"][1]["gain_error"] == first["rows"][1]["gain_error"] and record["config"]["seed"] == 0
+    assert set(record["iv_strength"]) == {"1", "2"}  # DoubIL's lag and Stage I's
+    assert all(0 <= v["weakest"] <= v["median"] <= 1 for v in record["iv_strength"].values())
 
 
 def test_main_job_runs_from_the_command_line(tmp_path):
