@@ -30,6 +30,9 @@ error is the estimator's (weak instruments, few draws), not the optimiser's.
 ``c2l_s8`` and ``c2l_exact_s8`` are the same two with ``resampling.num_samples = 8`` draws per step instead of the
 main job's 2: each half of the double-sample loss then averages 4 draws, which lowers the variance of the
 weakly identified directions. They measure whether more draws are the remedy where C2L's error stays high.
+``c2l_star_sa`` is C2L* whose adversary reads Stage I's instrument ``(s_{t-k}, a_{t-k-1})``
+(``minimax.adversary_instrument = state_action``) instead of ``s_{t-k}``: a stronger instrument at the valid lag
+(``benchmarks/bench_instrument_strength.py``), so a test of whether strength carries over to the estimate.
 
 A consistent estimator's error shrinks as ``N`` grows (about ``1/2`` from 20 to 80 trajectories, as
 ``1/sqrt(N)``); a biased one's levels off. The report shows both sizes paired per system, and each method
@@ -38,7 +41,8 @@ against BC, C2L* and C2L.
 Usage::
 
     nice -n 5 python benchmarks/bench_linear_systems.py run        # 10 systems x N = 20, 80; resumable
-    python benchmarks/bench_linear_systems.py run --methods bc c2l_s8 c2l_exact_s8   # more draws per step
+    python benchmarks/bench_linear_systems.py run --methods c2l_s8 c2l_exact_s8   # more draws per step
+    python benchmarks/bench_linear_systems.py run --methods c2l_star_sa           # C2L*, state-action adversary
     python benchmarks/bench_linear_systems.py run --systems 0 1 --ns 20 --methods bc c2l
     python benchmarks/bench_linear_systems.py report --results-md RESULTS.md
 
@@ -90,12 +94,17 @@ DML_VARIANTS = {
     "dml_il_deepiv": {"score": "deepiv", "num_samples": 8, "unbiased": True},
     "dml_il_orthogonal": {"score": "orthogonal", "num_samples": 8, "unbiased": True},
 }
-#: C2L and its exact minimiser with more draws per step: ``{variant: (method, resampling.num_samples)}``.
-DRAW_VARIANTS = {"c2l_s8": ("c2l", 8), "c2l_exact_s8": ("c2l_exact", 8)}
-METHODS = (*TRAIN_METHODS, *EXACT_METHODS, *DRAW_VARIANTS, *DML_VARIANTS)
+#: Methods run with some of the main job's settings changed: ``{variant: (method, {section: {key: value}})}``.
+CONFIG_VARIANTS = {
+    "c2l_s8": ("c2l", {"resampling": {"num_samples": 8}}),
+    "c2l_exact_s8": ("c2l_exact", {"resampling": {"num_samples": 8}}),
+    "c2l_star_sa": ("c2l_star", {"minimax": {"adversary_instrument": "state_action"}}),
+}
+METHODS = (*TRAIN_METHODS, *EXACT_METHODS, *CONFIG_VARIANTS, *DML_VARIANTS)
 DEFAULT_METHODS = (*TRAIN_METHODS, *EXACT_METHODS, "dml_il")
 LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", "c2l_star": "C2L*",
           "c2l_exact": "C2L, exact minimiser", "c2l_s8": "C2L (S = 8)", "c2l_exact_s8": "C2L, exact minimiser (S = 8)",
+          "c2l_star_sa": "C2L* (state-action adversary)",
           "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
           "dml_il_orthogonal": "DML-IL (orthogonal)"}
 #: The default run: systems, dataset sizes, episode length and dataset seed base (``data_seed + system``).
@@ -120,16 +129,22 @@ def main_job_config(overrides=()) -> dict:
     return utils.to_dict(cfg)
 
 
-def with_num_samples(cfg: dict, num_samples: int) -> dict:
-    """``cfg`` with ``resampling.num_samples`` set to ``num_samples`` (a copy; ``cfg`` is left as it is).
+def with_settings(cfg: dict, changes: dict) -> dict:
+    """``cfg`` with ``changes`` (``{section: {key: value}}``) applied to its sections (a copy; ``cfg`` is kept).
 
     Examples:
-        >>> with_num_samples({"resampling": {"num_samples": 2, "batch_size": 32}}, 8)["resampling"]
-        {'num_samples': 8, 'batch_size': 32}
+        >>> with_settings({"resampling": {"num_samples": 2, "batch_size": 32}}, {"resampling": {"num_samples": 8}})
+        {'resampling': {'num_samples': 8, 'batch_size': 32}}
     """
-    if not isinstance(num_samples, int) or num_samples < 2:
-        raise ValueError(f"the double-sample objective needs num_samples >= 2, got {num_samples!r}.")
-    return dict(cfg, resampling=dict(cfg["resampling"], num_samples=num_samples))
+    out = dict(cfg)
+    for section, values in changes.items():
+        if not isinstance(cfg.get(section), dict):
+            raise ValueError(f"the config has no section {section!r} to change; it has {sorted(cfg)}.")
+        unknown = sorted(set(values) - set(cfg[section]))
+        if unknown:
+            raise ValueError(f"{section} has no setting {unknown}; it has {sorted(cfg[section])}.")
+        out[section] = {**cfg[section], **values}
+    return out
 
 
 def dml_config(cfg: dict, variant: str) -> dict:
@@ -231,8 +246,8 @@ def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, 
     rows, bc_policies = [], {}
     for n, method in todo:  # BC first per N: its policy is the others' rollout policy / warm start, as in the main job
         subset = data[:n].clone()
-        base, draws = DRAW_VARIANTS.get(method, (method, None))
-        method_cfg = cfg if draws is None else with_num_samples(cfg, draws)
+        base, changes = CONFIG_VARIANTS.get(method, (method, {}))
+        method_cfg = with_settings(cfg, changes)
         if base not in ("bc", *DML_VARIANTS) and n not in bc_policies:  # one BC per N, when its row was done before
             bc_policies[n], _ = train_policy("bc", subset, lag=None, env_name="Linear", cfg=cfg, seed=args.seed,
                                              progress=False)
@@ -295,8 +310,7 @@ def comparison_block(rows: list[dict]) -> str:
         systems = sorted({s for (m, size), errs in cells.items() if size == n for s in errs})
         lines += [f"\n**N = {n} trajectories, {len(systems)} systems** (gain error `|K_hat − K|_F / |K|_F`; "
                   "vs X: systems won, mean reduction X − method [95% CI])\n",
-                  "| method | lag | gain error, mean ± std | median | "
-                  + " | ".join(f"vs {LABELS[r]}" for r in refs) + " |",
+                  "| method | lag | gain error, mean ± std | median |" + "".join(f" vs {LABELS[r]} |" for r in refs),
                   "|---|---|---|---|" + "---|" * len(refs)]
         for method in methods:
             errors = cells.get((method, n))
@@ -307,8 +321,7 @@ def comparison_block(rows: list[dict]) -> str:
             mean, std = mean_std(list(errors.values()))
             compared = ["–" if ref == method else _paired(errors, cells.get((ref, n), {})) for ref in refs]
             lines.append(f"| {LABELS[method]} | {', '.join(lags)} | {mean:.3f} ± {std:.3f} | "
-                         f"{statistics.median(errors.values()):.3f} | "
-                         + " | ".join(compared) + " |")
+                         f"{statistics.median(errors.values()):.3f} |" + "".join(f" {c} |" for c in compared))
     return "\n".join(lines).lstrip("\n") + "\n"
 
 

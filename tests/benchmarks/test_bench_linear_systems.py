@@ -61,12 +61,22 @@ def test_tables_pair_the_systems():
     assert bench.consistency_block([r for r in rows() if r["num_trajectories"] == 20]) == ""
 
 
-def test_with_num_samples_copies_the_config_and_validates():
+def test_with_settings_copies_the_config_and_validates():
     cfg = {"resampling": {"num_samples": 2, "batch_size": 32}, "train": {"steps": 10}}
-    assert bench.with_num_samples(cfg, 8)["resampling"] == {"num_samples": 8, "batch_size": 32}
+    changed = bench.with_settings(cfg, {"resampling": {"num_samples": 8}})
+    assert changed["resampling"] == {"num_samples": 8, "batch_size": 32} and changed["train"] is cfg["train"]
     assert cfg["resampling"]["num_samples"] == 2
-    with pytest.raises(ValueError, match="num_samples >= 2"):
-        bench.with_num_samples(cfg, 1)
+    with pytest.raises(ValueError, match="no section 'minimax'"):
+        bench.with_settings(cfg, {"minimax": {"lr": 1.0}})
+    with pytest.raises(ValueError, match="no setting \\['num_sample'\\]"):
+        bench.with_settings(cfg, {"resampling": {"num_sample": 8}})
+
+
+def test_every_config_variant_changes_real_settings_of_the_main_job():
+    cfg = bench.main_job_config()
+    for variant, (method, changes) in bench.CONFIG_VARIANTS.items():
+        assert method in (*bench.TRAIN_METHODS, *bench.EXACT_METHODS) and variant in bench.LABELS
+        assert bench.with_settings(cfg, changes) != cfg
 
 
 def test_draw_variant_rows_record_their_own_method(tmp_path, monkeypatch):
