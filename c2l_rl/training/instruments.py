@@ -113,6 +113,10 @@ def lag_strength(data: TensorDictBase, lag: int, *, instrument: str = "state",
         >>> round(lag_strength(data, 2).weakest, 1)
         0.8
     """
+    if not isinstance(data, TensorDictBase):
+        raise ValueError(f"data must be a TensorDict of demonstrations, got {type(data).__name__}.")
+    if data.get(observation_key, default=None) is None:
+        raise ValueError(f"data has no states under {observation_key!r}; its keys are {sorted(map(str, data.keys()))}.")
     annotated = annotate_instrument(data.clone(), lag, instrument=instrument)
     usable = annotated.get("iv_mask") & annotated.get(("collector", "mask"), torch.ones_like(annotated.get("iv_mask")))
     z = torch.cat([annotated.get(key)[usable] for key in instrument_keys(instrument)], -1)

@@ -60,3 +60,12 @@ def test_lag_strength_uses_the_usable_steps_only():
     assert strength.num_rows == 47 + 47 + 27 and strength.num_instruments == 3
     assert torch.allclose(strength.canonical_correlations, expected.canonical_correlations)
     assert torch.equal(data["observation"], states)  # not modified
+
+
+def test_lag_strength_validates_its_input():
+    with pytest.raises(ValueError, match="TensorDict of demonstrations"):
+        lag_strength(torch.zeros(3, 5), 1)
+    with pytest.raises(ValueError, match="no states under 'obs'"):
+        lag_strength(_data(), 1, observation_key="obs")
+    with pytest.raises(ValueError, match="lag"):
+        lag_strength(_data(), 0)
