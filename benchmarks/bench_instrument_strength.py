@@ -32,7 +32,6 @@ they have for the same settings and commit; ``report`` prints the tables and reb
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -46,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # python benchmarks/bench_instrument_strength.py: import the recipes package
     sys.path.insert(0, str(ROOT))
 
+from c2l_rl._io import append_jsonl, read_jsonl  # noqa: E402
 from c2l_rl._markdown import report_blocks  # noqa: E402
 from c2l_rl.aggregate import mean_std  # noqa: E402
 from c2l_rl.provenance import BENCHMARK_CODE, code_version  # noqa: E402
@@ -93,9 +93,7 @@ def lag_rows(data, lags: list[int], duration: int, instruments=INSTRUMENTS) -> l
 
 def read_rows(path: Path = RESULTS) -> list[dict]:
     """The rows of ``path`` (none if it does not exist)."""
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return read_jsonl(path)
 
 
 def strength_block(rows: list[dict]) -> str:
@@ -125,7 +123,8 @@ def strength_block(rows: list[dict]) -> str:
                 weakest = mean_std([r["weakest"] for r in by_seed.values()])
                 median = mean_std([r["median"] for r in by_seed.values()])
                 cd = statistics.median(r["cragg_donald"] for r in by_seed.values())
-                lines.append(f"| {instrument} | {lag} | {'yes' if lag >= sample['duration'] - 1 else 'no'} | "
+                valid = next(iter(by_seed.values()))["valid"]
+                lines.append(f"| {instrument} | {lag} | {'yes' if valid else 'no'} | "
                              f"{len(by_seed)} | {weakest[0]:.3f} ± {weakest[1]:.3f} | "
                              f"{median[0]:.3f} ± {median[1]:.3f} | {cd:.1f} |")
     return "\n".join(lines).lstrip("\n") + "\n"
@@ -157,7 +156,7 @@ def linear_systems_block(rows: list[dict], gain_rows: list[dict] | None = None) 
              + " | ".join(bench_linear_systems.LABELS[m] for m in methods) + " |",
              "|---|---|---|---|" + "---|" * len(methods)]
     for system in systems:
-        lag_1, valid = strength.get((system, big, 1)), strength[(system, big, valid_lag)]
+        lag_1, valid = strength[(system, big, 1)], strength[(system, big, valid_lag)]
         cells = [f"{errors[(m, big)][system]:.3f}" if system in errors.get((m, big), {}) else "–" for m in methods]
         lines.append(f"| {system} | {lag_1['weakest']:.3f} | {valid['weakest']:.3f} | {valid['cragg_donald']:.1f} | "
                      + " | ".join(cells) + " |")
@@ -205,8 +204,7 @@ def run(args) -> None:
                 row = {"kind": "t2", "env": env, "seed": seed, "num_trajectories": args.n,
                        "duration": int(cfg["duration"]), **row, "dataset": spec.key, "settings_hash": digest,
                        "code": code}
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                append_jsonl(args.out, row)
             print(f"{env} seed {seed}: lags {lags} in {time.perf_counter() - start:.1f} s", flush=True)
     print(strength_block(read_rows(args.out)))
 
@@ -217,9 +215,9 @@ def run_linear_systems(args) -> None:
     code = code_version(BENCHMARK_CODE)
     cfg = bench_linear_systems.main_job_config(args.override)
     lags = sorted({1, cfg["duration"] - 1})
-    ns, train_seed = list(bench_linear_systems.NS), 0  # the benchmark's defaults: its rows' settings hash
+    ns = list(bench_linear_systems.NS)  # the benchmark's defaults: its rows' settings hash
     digest = bench_linear_systems.settings_hash(cfg, bench_linear_systems.MAX_STEPS, bench_linear_systems.DATA_SEED,
-                                                train_seed, max(ns))
+                                                bench_linear_systems.TRAIN_SEED, max(ns))
     done = {(r["system_seed"], r["num_trajectories"], r["lag"], r["settings_hash"], r["code"])
             for r in read_rows(args.out) if r["kind"] == "linear_systems"}
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -233,8 +231,7 @@ def run_linear_systems(args) -> None:
             for row in lag_rows(data[:n], lags, int(cfg["duration"]), instruments=("state",)):
                 row = {"kind": "linear_systems", "env": "Linear", "system_seed": system, "num_trajectories": n,
                        "duration": int(cfg["duration"]), **row, "settings_hash": digest, "code": code}
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                append_jsonl(args.out, row)
         print(f"system {system}: done", flush=True)
     print(linear_systems_block(read_rows(args.out)))
 

@@ -73,6 +73,7 @@ if str(ROOT) not in sys.path:  # python benchmarks/bench_linear_systems.py: impo
     sys.path.insert(0, str(ROOT))
 
 from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv  # noqa: E402
+from c2l_rl._io import append_jsonl, read_jsonl  # noqa: E402
 from c2l_rl._markdown import report_blocks  # noqa: E402
 from c2l_rl.aggregate import mean_std, paired_difference  # noqa: E402
 from c2l_rl.data.resampling import RolloutEnvFactory  # noqa: E402
@@ -107,8 +108,8 @@ LABELS = {"bc": "BC", "doubil": "DoubIL", "residuil": "ResiduIL", "c2l": "C2L", 
           "c2l_star_sa": "C2L* (state-action adversary)",
           "dml_il": "DML-IL", "dml_il_m1": "DML-IL (M = 1)", "dml_il_deepiv": "DML-IL (DeepIV loss)",
           "dml_il_orthogonal": "DML-IL (orthogonal)"}
-#: The default run: systems, dataset sizes, episode length and dataset seed base (``data_seed + system``).
-SYSTEMS, NS, MAX_STEPS, DATA_SEED = tuple(range(10)), (20, 80), 200, 1000
+#: The default run: systems, dataset sizes, episode length, dataset seed base (``data_seed + system``), training seed.
+SYSTEMS, NS, MAX_STEPS, DATA_SEED, TRAIN_SEED = tuple(range(10)), (20, 80), 200, 1000, 0
 #: The methods every other one is compared with in the report.
 REFERENCES = ("bc", "c2l_star", "c2l")
 
@@ -207,9 +208,7 @@ def settings_hash(cfg: dict, max_steps: int, data_seed: int, train_seed: int, co
 
 def read_rows(path: Path = RESULTS) -> list[dict]:
     """The rows of ``path`` (none if it does not exist)."""
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return read_jsonl(path)
 
 
 def confounding_of(cfg: dict) -> dict:
@@ -271,8 +270,7 @@ def run_system(system: int, ns: list[int], methods: list[str], cfg: dict, args, 
                "data_seed": data_seed, "collected_trajectories": n_max, "train_seed": args.seed,
                "max_steps": args.max_steps,
                "confounding": confounding, "settings_hash": digest, "code": code}
-        with open(args.out, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        append_jsonl(args.out, row)
         rows.append(row)
     return rows
 
@@ -388,7 +386,7 @@ def main(argv=None) -> None:
     parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=METHODS)
     parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
     parser.add_argument("--data-seed", type=int, default=DATA_SEED, help="dataset seed = data_seed + system_seed")
-    parser.add_argument("--seed", type=int, default=0, help="training seed of every method")
+    parser.add_argument("--seed", type=int, default=TRAIN_SEED, help="training seed of every method")
     parser.add_argument("--override", nargs="*", default=[], help="Hydra overrides of the main job's config")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--results-md", help="report: rebuild this file's bench_linear_systems blocks")

@@ -81,9 +81,9 @@ def _append(path: Path, row: dict) -> None:
 
 
 def _rows(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    from c2l_rl._io import read_jsonl
+
+    return read_jsonl(path)
 
 
 # ----------------------------------------------------------------------------------------------- data

@@ -26,7 +26,7 @@ from typing import IO, Any
 
 import torch
 
-__all__ = ["json_default", "torch_save_atomic", "write_json_atomic"]
+__all__ = ["append_jsonl", "json_default", "read_jsonl", "torch_save_atomic", "write_json_atomic"]
 
 
 def json_default(value: Any) -> Any:
@@ -89,3 +89,28 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int = 1, all
 def torch_save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save(obj, path)`` atomically (no torn checkpoint if the process dies) and returns the path."""
     return _write_atomic(path, lambda handle: torch.save(obj, handle))
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The JSON rows of a JSON-lines file, one per non-empty line; none if the file does not exist.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> from c2l_rl._io import append_jsonl, read_jsonl
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "rows.jsonl"
+        >>> read_jsonl(path)
+        []
+        >>> append_jsonl(path, {"seed": 0}); append_jsonl(path, {"seed": 1})
+        >>> read_jsonl(path)
+        [{'seed': 0}, {'seed': 1}]
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def append_jsonl(path: str | os.PathLike, row: dict) -> None:
+    """Appends ``row`` as one line to a JSON-lines file (a resumable benchmark's rows, one per finished unit)."""
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
