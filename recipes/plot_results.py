@@ -35,6 +35,7 @@ seed has no std).
 from __future__ import annotations
 
 import math
+import statistics
 import sys
 import warnings
 from collections import defaultdict
@@ -601,6 +602,45 @@ def evaluation_noise_table(by_env: dict, setting: str) -> str:
     return "\n".join(lines)
 
 
+def training_time_table(by_env: dict, setting: str, *, baseline: str = "bc") -> str:
+    """Markdown: per (env, method, N) the median ``train_s`` over the seeds, and the median over seeds of its
+    ratio to the ``baseline`` row of the same (N, seed), which ran on the same dataset under the same load.
+
+    ``train_s`` is Stage II alone (C2L's and DoubIL's include their rollouts, not the cached BC policy they
+    roll out); Stage I and the evaluation are left out. Rows of every status that trained are counted.
+    """
+    if baseline not in METHOD_LABELS:
+        raise ValueError(f"unknown baseline {baseline!r}; expected one of {sorted(METHOD_LABELS)}")
+    lines = []
+    for env in ordered_envs(by_env):
+        rows = [r for r in by_env[env] if r["setting"] == setting and r.get("train_s") is not None]
+        if not rows:
+            continue
+        seconds = defaultdict(dict)
+        for r in rows:
+            seconds[(r["method"], r["num_trajectories"])][r["seed"]] = float(r["train_s"])
+        ns = sorted({n for _, n in seconds})
+        lines += [f"\n**{env}, {setting}: training seconds per row**, median over seeds (× {METHOD_LABELS[baseline]}: "
+                  f"median ratio to the {METHOD_LABELS[baseline]} row of the same N and seed)\n",
+                  "| method | " + " | ".join(f"N={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
+        for method in _methods(rows):
+            cells = []
+            for n in ns:
+                own = seconds.get((method, n), {})
+                if not own:
+                    cells.append("–")
+                    continue
+                median = statistics.median(own.values())
+                text = f"{median:.0f}" if median >= 100 else f"{median:.3g}"
+                base = seconds.get((baseline, n), {})
+                ratios = [own[s] / base[s] for s in sorted(set(own) & set(base)) if base[s] > 0]
+                if method != baseline and ratios:
+                    text += f" (×{statistics.median(ratios):.2g})"
+                cells.append(text)
+            lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def wall_times(by_env: dict) -> str:
     lines = []
     for env in ordered_envs(by_env):
@@ -724,7 +764,8 @@ def c2l_claims_table(by_env: dict, *, mse_key: str, setting: str = "confounded")
 def tables_markdown(iv: dict, policy: dict, *, profile: str, mse_key: str, baselines=PAIRED_BASELINES,
                     paired: bool = True) -> str:
     """Every Markdown table of one profile's rows: T1 accuracy, then per T2 setting the mean ± std table,
-    the paired comparisons with ``baselines`` and the evaluation-noise table, then the C2L paper's claim
+    the paired comparisons with ``baselines``, the evaluation-noise table and the training times
+    (:func:`training_time_table`), then the C2L paper's claim
     (:func:`c2l_claims_table`), DML-IL's (:func:`dml_il_claims_table`) and the cell wall times."""
     parts = []
     if iv:
@@ -746,6 +787,9 @@ def tables_markdown(iv: dict, policy: dict, *, profile: str, mse_key: str, basel
         noise = evaluation_noise_table(policy, setting)
         if noise:
             parts += [f"### T2: {setting}, evaluation noise vs seed spread\n", noise, ""]
+        times = training_time_table(policy, setting)
+        if times:
+            parts += [f"### T2: {setting}, training time\n", times, ""]
     c2l_claims = c2l_claims_table(policy, mse_key=mse_key)
     if c2l_claims:
         parts += [f"## T2: C2L's paper claim (C2L and C2L* beat BC, DoubIL and ResiduIL in ≥ {CLAIM_MIN_WINS} of "

@@ -21,6 +21,7 @@ SEEDS = range(5)
 J_EXPERT, J_RANDOM, EPISODES = 80.0, -120.0, 4
 DIVERGED = {("c2l", 10, 3), ("doubil", 20, 1)}  # (method, N, seed) rows with status "diverged"
 NO_J_STD = {("dml_il", 20, 4)}  # an ok row without J_std: no evaluation SE
+TRAIN_SECONDS = {"bc": 10.0, "doubil": 30.0, "c2l": 40.0, "dml_il": 20.0}
 
 
 def make_rows() -> list[dict]:
@@ -33,7 +34,8 @@ def make_rows() -> list[dict]:
             for seed in SEEDS:
                 row = {"sweep": "policy", "env": ENV, "setting": "confounded", "method": method,
                        "num_trajectories": n, "seed": seed, "settings_hash": "h", "wall_s": 1.0,
-                       "settings": {"eval_episodes": EPISODES, "eval_seed": 1000}}
+                       "settings": {"eval_episodes": EPISODES, "eval_seed": 1000},
+                       "train_s": TRAIN_SECONDS[method] * (1.0 + 0.5 * rng.random())}
                 if (method, n, seed) in DIVERGED:  # finite but absurd numbers: only its status keeps it out
                     rows.append({**row, "status": "diverged", "mse_confounded": 1e6, "mse_clean": 1e6,
                                  "J_normalized": -1e6, "J": -1e8, "J_std": 1e3})
@@ -150,6 +152,28 @@ def test_evaluation_noise_cells_match_the_rows(sweep):
         assert rest == ([f"({len(ses)} of {len(ok)})"] if len(ses) < len(ok) else [])
         assert flag == ("yes" if np.mean(ses) < expected_std else "no")
     assert ("C2L", "10", "4") in {tuple(r[:3]) for r in body}  # the diverged seed is not counted
+
+
+def test_training_time_cells_match_the_rows(sweep):
+    rows, _, tables = sweep
+    body = tables[_heading(tables, "training seconds")]
+    labels = plot_results.METHOD_LABELS
+    assert [r[0] for r in body] == [labels[m] for m in METHODS]
+    for label, *cells in body:
+        method = next(m for m in METHODS if labels[m] == label)
+        for n, cell in zip(NS, cells):
+            own = {r["seed"]: r["train_s"] for r in rows if r["method"] == method and r["num_trajectories"] == n}
+            bc = {r["seed"]: r["train_s"] for r in rows if r["method"] == "bc" and r["num_trajectories"] == n}
+            median = np.median(list(own.values()))  # a diverged run trained too: it is counted
+            expected = f"{median:.0f}" if median >= 100 else f"{median:.3g}"
+            if method != "bc":
+                expected += f" (×{np.median([own[s] / bc[s] for s in own]):.2g})"
+            assert cell == expected, (method, n)
+
+
+def test_training_time_table_refuses_an_unknown_baseline():
+    with pytest.raises(ValueError, match="unknown baseline 'nope'"):
+        plot_results.training_time_table({}, "confounded", baseline="nope")
 
 
 def test_mean_std_table_matches_the_rows(sweep):
