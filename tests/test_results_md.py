@@ -3,8 +3,9 @@
 Each block ``<!-- BEGIN plot_results: profile=... envs=... mse_key=... -->`` ... ``END`` is rebuilt from
 ``outputs/sweeps`` (rows from uncommitted code left out), each ``<!-- BEGIN bench_stage1: ... -->`` block
 from ``benchmarks/results/stage1_gym.jsonl``, each ``bench_linear_systems`` block from
-``benchmarks/results/linear_systems.jsonl`` and each ``bench_instrument_strength`` block from
-``benchmarks/results/instrument_strength.jsonl``; each is compared character for character, so a number in a
+``benchmarks/results/linear_systems.jsonl``, each ``bench_instrument_strength`` block from
+``benchmarks/results/instrument_strength.jsonl`` and each ``bench_resampling_spread`` block from
+``benchmarks/results/resampling_spread.jsonl``; each is compared character for character, so a number in a
 generated table cannot drift from the rows it came from.
 """
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_instrument_strength, bench_linear_systems, bench_stage1
+from benchmarks import bench_instrument_strength, bench_linear_systems, bench_resampling_spread, bench_stage1
 from c2l_rl._markdown import read_block
 from recipes import plot_results
 
@@ -28,6 +29,8 @@ BENCHMARKS = {
     bench_linear_systems.BLOCK_SOURCE: (bench_linear_systems.RESULTS_MD_BLOCKS, bench_linear_systems.read_rows),
     bench_instrument_strength.BLOCK_SOURCE: (bench_instrument_strength.RESULTS_MD_BLOCKS,
                                              bench_instrument_strength.read_rows),
+    bench_resampling_spread.BLOCK_SOURCE: (bench_resampling_spread.RESULTS_MD_BLOCKS,
+                                           bench_resampling_spread.read_rows),
 }
 BENCH_BLOCKS = [(source, name) for source in BENCHMARKS
                 for name in re.findall(rf"<!-- BEGIN {source}: (.+?) -->", RESULTS_MD.read_text())]
