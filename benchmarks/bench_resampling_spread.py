@@ -16,7 +16,8 @@ penalty's pull when the instrument is uninformative):
   unbiased sample variance, so any ``S >= 2`` estimates it without bias);
 * ``penalty``: ``spread / S`` at the sweep's ``S`` (``resampling.num_samples``), and the objective it is part of,
   the sample-mean loss of ``pi_1`` (per action dimension, as the loss reduces it);
-* ``identical``: the share of steps whose ``S`` draws are identical (0 when the draws differ, issue 12).
+* ``identical``: the share of steps whose ``S`` draws are identical (issue 12 asks that the draws differ; the
+  table gives the largest share over the seeds).
 
 The draws are made exactly as C2L makes them (:func:`c2l_rl.resample_from_iv` with the cell's resampling
 options and seed), on a seeded random subset of ``--steps`` usable steps per dataset and lag, which is
@@ -142,7 +143,7 @@ def spread_block(rows: list[dict]) -> str:
     for r in rows:
         cells.setdefault((r["env"], r["lag"]), {})[r["seed"]] = r
     order = {env: i for i, env in enumerate(DEFAULT_ENVS)}
-    lines = ["| env | lag | valid | seeds | steps per seed | identical draws | spread E tr Var(pi(s~) \\| z) | "
+    lines = ["| env | lag | valid | seeds | steps per seed | identical draws (max) | spread E tr Var(pi(s~) \\| z) | "
              + " | ".join(f"penalty at S = {s}" for s in REPORTED_DRAWS)
              + " | sample-mean loss at S = 2 | penalty share at S = 2 |",
              "|---|---|---|---|---|---|---|" + "---|" * len(REPORTED_DRAWS) + "---|---|"]
@@ -155,7 +156,7 @@ def spread_block(rows: list[dict]) -> str:
         penalties = " | ".join(f"{spread[0] / s:.4f}" for s in REPORTED_DRAWS)
         identical = max(r["identical"] for r in by_seed)
         lines.append(f"| {env} | {lag} | {'yes' if by_seed[0]['valid'] else 'no'} | {len(by_seed)} | "
-                     f"{min(r['num_steps'] for r in by_seed)} | {identical:.0%} | {_pm(spread, '.4f')} | "
+                     f"{min(r['num_steps'] for r in by_seed)} | {identical:.1%} | {_pm(spread, '.4f')} | "
                      f"{penalties} | " + (f"{_pm(loss, '.3f')} | {_pm(share, '.1%')} |" if at_two else "– | – |"))
     return "\n".join(lines) + "\n"
 

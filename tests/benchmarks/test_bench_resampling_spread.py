@@ -58,7 +58,7 @@ def test_spread_block_averages_over_the_seeds_and_gives_the_penalty_per_draw_cou
             for seed in range(3) for lag in (1, 2)]
     table = bench.spread_block(rows)
     lag_2 = next(line for line in table.splitlines() if line.startswith("| HalfCheetahBullet | 2 |"))
-    assert lag_2.split(" | ")[2:] == ["yes", "3", "2000", "0%", "0.0800 ± 0.0000", "0.0400", "0.0100",
+    assert lag_2.split(" | ")[2:] == ["yes", "3", "2000", "0.0%", "0.0800 ± 0.0000", "0.0400", "0.0100",
                                       "1.000 ± 0.000", "4.0% ± 0.0% |"]
     assert "± nan" not in bench.spread_block(rows[:2])  # one seed: the mean alone
     assert bench.spread_block([]) == ""
