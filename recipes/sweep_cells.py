@@ -63,7 +63,8 @@ STAGE2_SECTIONS = ("actor", "discriminator", "train", "minimax", "resampling", "
 #: Stage I's options (config/stage1.yaml).
 STAGE1_KEYS = ("max_lag", "alpha", "instrument", "regression")
 #: Config keys that only change how a sweep runs, never its numbers (excluded from settings hashes).
-EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "profile_name", "tag", "allow_dirty")
+EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "profile_name", "tag", "allow_dirty",
+                  "seeds")
 
 
 # ----------------------------------------------------------------------------- Hydra config groups
@@ -359,33 +360,63 @@ def run_cell(cfg, *, sweep: str, cell_keys: tuple[str, ...], name: str,
     Returns:
         the row (stored, or freshly computed and written).
     """
-    resolved = resolve_job_config(cfg)
-    torch.set_num_threads(int(resolved.get("threads", 1)))
-    utils.quiet_library_logs()
-    settings = settings_of(resolved, tuple(cell_keys) + tuple(ignore_keys))
-    settings["expert"] = expert_fingerprint(resolved["env"], resolved.get("env_kwargs"))
-    settings_hash = stable_hash(settings)
-    path = results_dir(resolved, sweep) / f"{name}.json"
-    row = finished_row(path, settings_hash, allow_dirty=bool(resolved.get("allow_dirty", False)))
-    if row is not None:
-        log.info("[skip] %s %s: finished (%s)", sweep, name, path)
-        return row
-    start = time.perf_counter()
-    measured = compute(resolved)
-    row = utils.json_safe({
-        "sweep": sweep,
-        "profile": resolved["profile_name"],
-        **{k: resolved[k] for k in cell_keys},
-        **measured,
-        "wall_s": time.perf_counter() - start,
-        "settings_hash": settings_hash,
-        "settings": settings,
-        "code": code_version(),
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    })
-    write_json_atomic(path, row)
-    log.info("[done] %s %s in %.1f s -> %s", sweep, name, row["wall_s"], path)
+    (row,) = run_cells([cfg], sweep=sweep, cell_keys=cell_keys, names=[name],
+                       compute_many=lambda cfgs: [compute(c) for c in cfgs], ignore_keys=ignore_keys)
     return row
+
+
+def run_cells(cfgs, *, sweep: str, cell_keys: tuple[str, ...], names: list[str],
+              compute_many: Callable[[list[dict]], list[dict]], ignore_keys: tuple[str, ...] = ()) -> list[dict]:
+    """Runs several cells in one job (e.g. every seed of a method, trained as one ensemble).
+
+    Each cell is skipped if finished, as in :func:`run_cell`; ``compute_many`` gets the resolved configs of the
+    unfinished ones and returns their measured entries in the same order. Each cell's row, settings hash and
+    file are what :func:`run_cell` would write for it alone; ``wall_s`` is the job's time shared equally.
+
+    Returns:
+        the rows, in the order of ``cfgs``.
+    """
+    if len(cfgs) != len(names) or not cfgs:
+        raise ValueError(f"run_cells needs one name per config, got {len(cfgs)} configs and {len(names)} names.")
+    resolved = [resolve_job_config(cfg) for cfg in cfgs]
+    torch.set_num_threads(int(resolved[0].get("threads", 1)))
+    utils.quiet_library_logs()
+    rows: list[dict | None] = []
+    pending = []
+    for i, (job, name) in enumerate(zip(resolved, names)):
+        settings = settings_of(job, tuple(cell_keys) + tuple(ignore_keys))
+        settings["expert"] = expert_fingerprint(job["env"], job.get("env_kwargs"))
+        settings_hash = stable_hash(settings)
+        path = results_dir(job, sweep) / f"{name}.json"
+        row = finished_row(path, settings_hash, allow_dirty=bool(job.get("allow_dirty", False)))
+        if row is not None:
+            log.info("[skip] %s %s: finished (%s)", sweep, name, path)
+        else:
+            pending.append((i, settings, settings_hash, path))
+        rows.append(row)
+    if pending:
+        start = time.perf_counter()
+        measured = compute_many([resolved[i] for i, *_ in pending])
+        if len(measured) != len(pending):
+            raise RuntimeError(f"compute_many returned {len(measured)} rows for {len(pending)} cells.")
+        wall = (time.perf_counter() - start) / len(pending)
+        for (i, settings, settings_hash, path), entries in zip(pending, measured):
+            job = resolved[i]
+            row = utils.json_safe({
+                "sweep": sweep,
+                "profile": job["profile_name"],
+                **{k: job[k] for k in cell_keys},
+                **entries,
+                "wall_s": wall,
+                "settings_hash": settings_hash,
+                "settings": settings,
+                "code": code_version(),
+                "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            })
+            write_json_atomic(path, row)
+            log.info("[done] %s %s in %.1f s -> %s", sweep, names[i], wall, path)
+            rows[i] = row
+    return rows
 
 
 def load_rows(root: Path) -> list[dict]:

@@ -28,6 +28,7 @@ unless ``allow_dirty=true``); ``python recipes/plot_results.py`` draws the figur
 """
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import logging
@@ -40,6 +41,7 @@ import hydra
 import torch
 
 from c2l_rl import evaluate_policy, expert_reference, load_expert
+from c2l_rl.training.ensemble import train_policies
 from c2l_rl.training.methods import METHODS, lag_source, linear_gain_error, method_lag, train_policy
 from c2l_rl.training.networks import make_actor
 
@@ -174,8 +176,12 @@ def cell_demonstrations(cfg: dict):
     return spec, sweep_cells.first_trajectories(dataset, int(cfg["num_trajectories"])), path, collect_s
 
 
-def learn_and_evaluate(cfg: dict) -> dict:
-    """Trains the cell's method and evaluates it; returns the measured entries of its row."""
+def prepare_cell(cfg: dict) -> tuple[dict, object, int | None, Path, int, bool]:
+    """A cell's data and lag: ``(row, data, lag, dataset_path, seed, trainable)``.
+
+    ``row`` holds the entries measured so far; ``trainable`` is False when Stage I rejected every lag (the
+    row is then final, with ``status="no_instrument"``).
+    """
     method = cfg["method"]
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}.")
@@ -183,7 +189,6 @@ def learn_and_evaluate(cfg: dict) -> dict:
     spec, data, path, collect_s = cell_demonstrations(cfg)
     row = {"dataset": spec.key, "collect_s": collect_s, "confounding": spec.confounding,
            "num_steps": int(data.get(("collector", "mask")).sum())}
-
     lag = None
     if lag_source(method) == "true":
         lag = utils.true_lag(cfg["duration"])
@@ -194,21 +199,18 @@ def learn_and_evaluate(cfg: dict) -> dict:
                    stage1_s=stage1["seconds"])
         if lag is None:
             log.warning("%s: Stage I rejected every lag 1..%d; no instrument for %s", spec.key, cfg["max_lag"], method)
-            return {**row, "status": "no_instrument", "lag": None}
+            return {**row, "status": "no_instrument", "lag": None}, data, None, path, seed, False
     row["lag"] = None if method == "bc" else method_lag(method, lag)
+    return row, data, lag, path, seed, True
 
-    start = time.perf_counter()
-    pi_1 = bc_policy(cfg, data, path, seed) if method in RESAMPLING_METHODS or method == "bc" else None
-    if method == "bc":
-        actor = pi_1
-    else:
-        actor, _ = train_policy(method, data, lag=lag, env_name=cfg["env"], cfg=cfg, seed=seed,
-                                env_kwargs=cfg["env_kwargs"], bc_policy=pi_1, progress=False)
-    row["train_s"] = time.perf_counter() - start
+
+def evaluate_cell(cfg: dict, row: dict, actor, data) -> dict:
+    """The cell's row completed with the trained ``actor``'s evaluation (or its divergence)."""
+    method, seed = cfg["method"], int(cfg["seed"])
     if not _finite_parameters(actor):
         log.warning("%s N=%d seed=%d: training diverged (non-finite parameters)", method, data.shape[0], seed)
         return {**row, "status": "diverged"}
-
+    spec = cell_dataset_spec(cfg)
     expert = load_expert(cfg["env"], **cfg["env_kwargs"])
     if cfg["env"] == "Linear":
         row["gain_error"] = linear_gain_error(actor, expert.module.gain)
@@ -237,10 +239,85 @@ def learn_and_evaluate(cfg: dict) -> dict:
     return {**row, **metrics, "status": status}
 
 
+def learn_and_evaluate(cfg: dict) -> dict:
+    """Trains the cell's method and evaluates it; returns the measured entries of its row."""
+    row, data, lag, path, seed, trainable = prepare_cell(cfg)
+    if not trainable:
+        return row
+    method = cfg["method"]
+    start = time.perf_counter()
+    pi_1 = bc_policy(cfg, data, path, seed) if method in RESAMPLING_METHODS or method == "bc" else None
+    if method == "bc":
+        actor = pi_1
+    else:
+        actor, _ = train_policy(method, data, lag=lag, env_name=cfg["env"], cfg=cfg, seed=seed,
+                                env_kwargs=cfg["env_kwargs"], bc_policy=pi_1, progress=False)
+    row["train_s"] = time.perf_counter() - start
+    return evaluate_cell(cfg, row, actor, data)
+
+
+def bc_policies(cfgs: list[dict], datas: list, paths: list[Path], seeds: list[int]) -> list:
+    """The cells' BC policies (:func:`bc_policy`): the cached ones loaded, the missing ones trained as one
+    seed ensemble (:func:`c2l_rl.training.ensemble.train_policies`) and cached."""
+    cfg = cfgs[0]
+    options = {k: cfg[k] for k in ("actor", "train")}
+    cache = [sweep_cells.derived_path(p, f"bc_N{d.shape[0]}_seed{s}.pt", options)
+             for d, p, s in zip(datas, paths, seeds)]
+    missing = [i for i, c in enumerate(cache) if not c.exists()]
+    if missing:
+        runs = train_policies("bc", [datas[i] for i in missing], seeds=[seeds[i] for i in missing], lag=None,
+                              env_name=cfg["env"], cfg=cfg, env_kwargs=cfg["env_kwargs"], progress=False)
+        for i, (actor, _) in zip(missing, runs):
+            sweep_cells.cached(cache[i], lambda a=actor: a, save=lambda a, p: torch.save(a.state_dict(), p),
+                               load=lambda p: None)
+    return [bc_policy(c, d, p, s) for c, d, p, s in zip(cfgs, datas, paths, seeds)]
+
+
+def learn_and_evaluate_seeds(cfgs: list[dict]) -> list[dict]:
+    """The cells of one (env, setting, method, N) for several seeds: trained as one seed ensemble
+    (:func:`c2l_rl.training.ensemble.train_policies`), evaluated seed by seed; one row's entries per cell."""
+    prepared = [prepare_cell(cfg) for cfg in cfgs]
+    todo = [i for i, p in enumerate(prepared) if p[5]]
+    rows = [p[0] for p in prepared]
+    if not todo:
+        return rows
+    cfg, method = cfgs[todo[0]], cfgs[todo[0]]["method"]
+    datas, lags = [prepared[i][1] for i in todo], [prepared[i][2] for i in todo]
+    paths, seeds = [prepared[i][3] for i in todo], [prepared[i][4] for i in todo]
+    start = time.perf_counter()
+    pis = (bc_policies([cfgs[i] for i in todo], datas, paths, seeds)
+           if method in RESAMPLING_METHODS or method == "bc" else None)
+    if method == "bc":
+        actors = pis
+    else:
+        runs = train_policies(method, datas, seeds=seeds, lag=lags, env_name=cfg["env"], cfg=cfg,
+                              env_kwargs=cfg["env_kwargs"], bc_policies=pis, progress=False)
+        actors = [actor for actor, _ in runs]
+    train_s = (time.perf_counter() - start) / len(todo)
+    for i, actor, data in zip(todo, actors, datas):
+        rows[i]["train_s"] = train_s
+        rows[i]["trained_with_seeds"] = seeds  # one ensemble; train_s is its time shared equally
+        rows[i] = evaluate_cell(cfgs[i], rows[i], actor, data)
+    return rows
+
+
 @hydra.main(config_path="config", config_name="sweep_policy", version_base=None)
-def main(cfg) -> dict:
-    return sweep_cells.run_cell(cfg, sweep="policy", cell_keys=CELL_KEYS, name=cell_name(cfg),
-                                compute=learn_and_evaluate, ignore_keys=ignored_keys(str(cfg["method"])))
+def main(cfg) -> dict | list[dict]:
+    """One cell, or with ``seeds=[...]`` one cell per seed trained as one seed ensemble (a list of rows)."""
+    ignore = ignored_keys(str(cfg["method"]))
+    if cfg.get("seeds") is None:
+        return sweep_cells.run_cell(cfg, sweep="policy", cell_keys=CELL_KEYS, name=cell_name(cfg),
+                                    compute=learn_and_evaluate, ignore_keys=ignore)
+    seeds = [int(s) for s in cfg["seeds"]]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {list(cfg['seeds'])}.")
+    cfgs = []
+    for seed in seeds:
+        job = copy.deepcopy(cfg)
+        job["seed"] = seed
+        cfgs.append(job)
+    return sweep_cells.run_cells(cfgs, sweep="policy", cell_keys=CELL_KEYS, names=[cell_name(c) for c in cfgs],
+                                 compute_many=learn_and_evaluate_seeds, ignore_keys=ignore)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ defaults:
 # ---- the cell
 method: bc                # bc | doubil | residuil | c2l | c2l_star | dml_il | dml_il_true
 num_trajectories: 50      # N: the first N trajectories of the seed's dataset
-seed: 0                   # dataset seed, training seed
+seed: 0                   # dataset seed, training seed (one cell; the profiles set seeds instead)
+seeds: null               # a list: one job per (env, setting, method, N) trains these seeds as one ensemble
 # ---- data: the setting group sets duration and the two noise factors, the env group the base scale
 setting: custom
 duration: 3

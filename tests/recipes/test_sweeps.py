@@ -74,6 +74,30 @@ def test_policy_cells_share_the_dataset_and_bc_policy_and_resume(tmp_path, compo
     assert again == doubil  # finished: returned, not recomputed (same "created" stamp)
 
 
+def test_seed_ensemble_cells_write_the_per_seed_rows_and_resume(tmp_path, compose_config, monkeypatch):
+    monkeypatch.setattr(sweep_cells, "code_version", lambda: CLEAN)
+    common = ["env=Linear", "setting=confounded", "num_trajectories=8", "max_trajectories=8", "max_steps_cap=60",
+              "train.steps=80", "eval_episodes=1", "max_lag=3",
+              f"data_root={tmp_path / 'data'}"]
+    for method in ("doubil", "residuil"):
+        ensemble = sweep_policy.main(compose_config("sweep_policy", *common, f"method={method}", "seeds=[0,1]",
+                                                    f"results_root={tmp_path / 'ensemble'}", plain=False))
+        assert [r["seed"] for r in ensemble] == [0, 1] and all(r["trained_with_seeds"] == [0, 1] for r in ensemble)
+        for seed, row in zip((0, 1), ensemble):
+            alone = sweep_policy.main(compose_config("sweep_policy", *common, f"method={method}", f"seed={seed}",
+                                                     f"results_root={tmp_path / 'single'}", plain=False))
+            # the same cell, the same settings hash; the ensemble's training equals the per-seed one up to rounding
+            assert row["settings_hash"] == alone["settings_hash"] and row["eval_seed"] == alone["eval_seed"]
+            assert row["mse_clean"] == pytest.approx(alone["mse_clean"], rel=1e-3, abs=1e-7)
+            assert row["gain_error"] == pytest.approx(alone["gain_error"], rel=1e-3)
+    # a rerun with one more seed computes only that seed
+    rows = sweep_policy.main(compose_config("sweep_policy", *common, "method=residuil", "seeds=[0,1,2]",
+                                            f"results_root={tmp_path / 'ensemble'}", plain=False))
+    assert rows[:2] == ensemble and rows[2]["trained_with_seeds"] == [2]
+    with pytest.raises(ValueError, match="distinct"):
+        sweep_policy.main(compose_config("sweep_policy", *common, "method=bc", "seeds=[1,1]", plain=False))
+
+
 def test_finished_rows_are_skipped_but_stale_and_dirty_rows_recomputed(tmp_path, monkeypatch):
     calls = []
 

@@ -6,5 +6,5 @@ eval_episodes: 20
 hydra:
   sweeper:
     params:
+      seeds: '[0,1,2,3,4]'   # one job (a method and N) trains these seeds as one ensemble
       num_trajectories: 10,20,30,40,50
-      seed: range(0,5)

@@ -8,5 +8,5 @@ eval_episodes: 3
 hydra:
   sweeper:
     params:
+      seeds: '[0,1,2]'   # one job (a method and N) trains these seeds as one ensemble
       num_trajectories: 10,20,30,40,50
-      seed: range(0,3)

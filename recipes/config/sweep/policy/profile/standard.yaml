@@ -9,5 +9,5 @@ eval_episodes: 10
 hydra:
   sweeper:
     params:
+      seeds: '[0,1,2]'   # one job (a method and N) trains these seeds as one ensemble
       num_trajectories: 10,30,50
-      seed: range(0,3)
