@@ -20,7 +20,8 @@ import torch
 
 from c2l_rl import evaluate_policy, format_summary, lag_strength, load_expert, summarize_demonstrations
 from c2l_rl._io import write_json_atomic
-from c2l_rl.training.methods import lag_source, linear_gain_error, method_lag, train_policy
+from c2l_rl.training.methods import lag_source, linear_gain_error, method_lag, resolve_config, train_policy
+from c2l_rl.validation import check_int, check_seed
 
 if __package__:  # python -m recipes.c2l, or imported as recipes.c2l
     from . import utils
@@ -42,12 +43,32 @@ def instrument_strengths(data, lag: int | None) -> dict[int, dict[str, float]]:
     return out
 
 
+def check_config(cfg: dict) -> None:
+    """Fails with a clear message on a bad option before any work (collection takes minutes on the gym envs).
+
+    Examples:
+        >>> check_config({"seed": "abc", "methods": ["bc"], "num_trajectories": 5})
+        Traceback (most recent call last):
+        ...
+        ValueError: seed must be a non-negative integer; got 'abc'.
+    """
+    check_seed(cfg["seed"], allow_none=False)
+    check_int("num_trajectories", cfg["num_trajectories"], minimum=1)
+    methods = cfg["methods"]
+    if isinstance(methods, str) or not methods:
+        raise ValueError(f"methods must be a non-empty list such as [bc,c2l_star], got {methods!r}.")
+    for method in methods:
+        lag_source(method)  # raises "Unknown method ..." with the registered names
+    resolve_config(cfg)  # Stage II's options
+
+
 def run(cfg: dict) -> dict:
     """Runs the main job on a resolved config; returns ``{"lag", "rows", "log_dir"}``.
 
     Each row holds the method, its lag, the evaluation metrics of :data:`TABLE_METRICS`, the training
     seconds and, on ``Linear``, the relative error of the learned gain against the LQR gain.
     """
+    check_config(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     utils.quiet_library_logs()
     env_name, env_kwargs, seed = cfg["env"], dict(cfg["env_kwargs"] or {}), int(cfg["seed"])

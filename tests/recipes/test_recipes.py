@@ -103,6 +103,22 @@ def test_main_job_on_linear_gives_finite_reproducible_rows(compose_config, tmp_p
     assert all(0 <= v["weakest"] <= v["median"] <= 1 for v in record["iv_strength"].values())
 
 
+@pytest.mark.parametrize("override, message", [
+    ("methods=[bc,gail]", "Unknown method 'gail'"),
+    ("seed=abc", "seed must be a non-negative integer"),
+    ("num_trajectories=0", "num_trajectories"),
+    ("minimax.lr_schedule=cosine", "lr_schedule"),
+])
+def test_main_job_refuses_a_bad_option_before_collecting(compose_config, monkeypatch, override, message):
+    def collect(*args, **kwargs):
+        raise AssertionError("collected before the config was checked")
+
+    monkeypatch.setattr(utils, "collect", collect)
+    monkeypatch.setattr(utils, "output_dir", collect)
+    with pytest.raises(ValueError, match=message):
+        c2l.run(compose_config("c2l", override))
+
+
 def test_main_job_runs_from_the_command_line(tmp_path):
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "recipes" / "c2l.py"), "num_trajectories=6", "max_steps=60",
