@@ -165,11 +165,21 @@ def regime_table(rows) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+#: The generated blocks of RESULTS.md / stage2_diagnosis.md (``tests/test_results_md.py`` checks them).
+RESULTS_MD_BLOCKS = {"held-out imitation loss per weight decay": regime_table}
+
+
+def read_rows(path: Path = RESULTS) -> list[dict]:
+    """The committed rows."""
+    return read_jsonl(path)
+
+
 def report(args) -> None:
-    rows = read_jsonl(args.out)
+    rows = read_rows(args.out)
     if not rows:
         raise SystemExit(f"No rows in {args.out}; run `python benchmarks/bench_stage2_regime.py run` first.")
-    report_blocks(rows, {"stage2_regime": regime_table}, source=BLOCK_SOURCE, results_md=args.results_md)
+    for target in args.results_md or [None]:
+        report_blocks(rows, RESULTS_MD_BLOCKS, source=BLOCK_SOURCE, results_md=target)
 
 
 def _cell(text: str) -> tuple[str, int]:
@@ -193,7 +203,7 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--override", nargs="*", default=[], help="Hydra overrides of the sweep's cell config")
     parser.add_argument("--out", type=Path, default=RESULTS)
-    parser.add_argument("--results-md", help="report: rebuild this file's bench_stage2_regime block")
+    parser.add_argument("--results-md", nargs="*", help="report: rebuild these files' bench_stage2_regime block")
     args = parser.parse_args(argv)
     if args.mode == "run" and any(0 <= s <= 4 for s in args.seeds):
         parser.error("--seeds 0-4 are the reported seeds: choose the regime on other datasets")

@@ -370,8 +370,9 @@ def run_cells(cfgs, *, sweep: str, cell_keys: tuple[str, ...], names: list[str],
     """Runs several cells in one job (e.g. every seed of a method, trained as one ensemble).
 
     Each cell is skipped if finished, as in :func:`run_cell`; ``compute_many`` gets the resolved configs of the
-    unfinished ones and returns their measured entries in the same order. Each cell's row, settings hash and
-    file are what :func:`run_cell` would write for it alone; ``wall_s`` is the job's time shared equally.
+    unfinished ones and yields (or returns) their measured entries in the same order; each row is written as
+    soon as its entries arrive. Each cell's row, settings hash and file are what :func:`run_cell` would write
+    for it alone. An entry's own ``wall_s`` is kept; otherwise the job's time so far is shared by its rows.
 
     Returns:
         the rows, in the order of ``cfgs``.
@@ -396,12 +397,14 @@ def run_cells(cfgs, *, sweep: str, cell_keys: tuple[str, ...], names: list[str],
         rows.append(row)
     if pending:
         start = time.perf_counter()
-        measured = compute_many([resolved[i] for i, *_ in pending])
-        if len(measured) != len(pending):
-            raise RuntimeError(f"compute_many returned {len(measured)} rows for {len(pending)} cells.")
-        wall = (time.perf_counter() - start) / len(pending)
-        for (i, settings, settings_hash, path), entries in zip(pending, measured):
+        count = 0
+        for (i, settings, settings_hash, path), entries in zip(pending, compute_many([resolved[i] for i, *_ in pending])):
+            count += 1
             job = resolved[i]
+            entries = dict(entries)
+            wall = entries.pop("wall_s", None)
+            if wall is None:  # the job's time so far, shared by the rows written so far
+                wall = (time.perf_counter() - start) / count
             row = utils.json_safe({
                 "sweep": sweep,
                 "profile": job["profile_name"],
@@ -413,9 +416,11 @@ def run_cells(cfgs, *, sweep: str, cell_keys: tuple[str, ...], names: list[str],
                 "code": code_version(),
                 "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             })
-            write_json_atomic(path, row)
+            write_json_atomic(path, row)  # each row as soon as it is measured: an interrupted job keeps it
             log.info("[done] %s %s in %.1f s -> %s", sweep, names[i], wall, path)
             rows[i] = row
+        if count != len(pending):
+            raise RuntimeError(f"compute_many gave {count} rows for {len(pending)} cells.")
     return rows
 
 

@@ -273,32 +273,38 @@ def bc_policies(cfgs: list[dict], datas: list, paths: list[Path], seeds: list[in
     return [bc_policy(c, d, p, s) for c, d, p, s in zip(cfgs, datas, paths, seeds)]
 
 
-def learn_and_evaluate_seeds(cfgs: list[dict]) -> list[dict]:
+def learn_and_evaluate_seeds(cfgs: list[dict]):
     """The cells of one (env, setting, method, N) for several seeds: trained as one seed ensemble
-    (:func:`c2l_rl.training.ensemble.train_policies`), evaluated seed by seed; one row's entries per cell."""
+    (:func:`c2l_rl.training.ensemble.train_policies`), then evaluated seed by seed. Yields each cell's row
+    entries as soon as it is evaluated; a row's ``wall_s`` is its share of the preparation and training plus
+    its own evaluation."""
+    start = time.perf_counter()
     prepared = [prepare_cell(cfg) for cfg in cfgs]
     todo = [i for i, p in enumerate(prepared) if p[5]]
-    rows = [p[0] for p in prepared]
-    if not todo:
-        return rows
-    cfg, method = cfgs[todo[0]], cfgs[todo[0]]["method"]
-    datas, lags = [prepared[i][1] for i in todo], [prepared[i][2] for i in todo]
-    paths, seeds = [prepared[i][3] for i in todo], [prepared[i][4] for i in todo]
-    start = time.perf_counter()
-    pis = (bc_policies([cfgs[i] for i in todo], datas, paths, seeds)
-           if method in RESAMPLING_METHODS or method == "bc" else None)
-    if method == "bc":
-        actors = pis
-    else:
-        runs = train_policies(method, datas, seeds=seeds, lag=lags, env_name=cfg["env"], cfg=cfg,
-                              env_kwargs=cfg["env_kwargs"], bc_policies=pis, progress=False)
-        actors = [actor for actor, _ in runs]
-    train_s = (time.perf_counter() - start) / len(todo)
-    for i, actor, data in zip(todo, actors, datas):
-        rows[i]["train_s"] = train_s
-        rows[i]["trained_with_seeds"] = seeds  # one ensemble; train_s is its time shared equally
-        rows[i] = evaluate_cell(cfgs[i], rows[i], actor, data)
-    return rows
+    if todo:
+        cfg, method = cfgs[todo[0]], cfgs[todo[0]]["method"]
+        datas, lags = [prepared[i][1] for i in todo], [prepared[i][2] for i in todo]
+        paths, seeds = [prepared[i][3] for i in todo], [prepared[i][4] for i in todo]
+        train_start = time.perf_counter()
+        pis = (bc_policies([cfgs[i] for i in todo], datas, paths, seeds)
+               if method in RESAMPLING_METHODS or method == "bc" else None)
+        if method == "bc":
+            actors = pis
+        else:
+            runs = train_policies(method, datas, seeds=seeds, lag=lags, env_name=cfg["env"], cfg=cfg,
+                                  env_kwargs=cfg["env_kwargs"], bc_policies=pis, progress=False)
+            actors = [actor for actor, _ in runs]
+        train_s = (time.perf_counter() - train_start) / len(todo)
+        trained = dict(zip(todo, actors))
+    shared = (time.perf_counter() - start) / len(cfgs)
+    for i, (row, data, *_rest) in enumerate(prepared):
+        if i not in todo:
+            yield {**row, "wall_s": shared}
+            continue
+        eval_start = time.perf_counter()
+        row = {**row, "train_s": train_s, "trained_with_seeds": seeds}  # one ensemble; train_s its share
+        row = evaluate_cell(cfgs[i], row, trained[i], data)
+        yield {**row, "wall_s": shared + time.perf_counter() - eval_start}
 
 
 @hydra.main(config_path="config", config_name="sweep_policy", version_base=None)
