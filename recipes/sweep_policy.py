@@ -139,16 +139,24 @@ def bc_policy(cfg: dict, data, dataset_path: Path, seed: int):
 
 @functools.lru_cache(maxsize=32)
 def shared_expert_reference(env: str, env_kwargs_json: str, episodes: int, seed: int, max_steps: int,
-                            confounding_json: str):
-    """The expert's evaluation rollouts of a cell, made once per process for all the methods that share them.
+                            confounding_json: str, cache_path: str | None = None):
+    """The expert's evaluation rollouts of a cell, made once for all the methods that share them.
 
     Every method of one (env, setting, N, seed) is evaluated on the same seeded episodes
     (``sweep_cells.evaluation_seed``), and the expert's side of ``evaluate_policy`` does not depend on
-    the policy, so a sweep that runs the methods in one process rolls the expert out once.
+    the policy, so it is rolled out once per process and, with ``cache_path``, saved there for the other
+    methods' jobs (two of an evaluation's four rollouts).
     """
     env_kwargs, confounding = json.loads(env_kwargs_json), json.loads(confounding_json)
-    return expert_reference(env, expert=load_expert(env, **env_kwargs), episodes=episodes, seed=seed,
-                            confounding=confounding, env_kwargs=env_kwargs, max_steps=max_steps)
+
+    def compute():
+        return expert_reference(env, expert=load_expert(env, **env_kwargs), episodes=episodes, seed=seed,
+                                confounding=confounding, env_kwargs=env_kwargs, max_steps=max_steps)
+
+    if cache_path is None:
+        return compute()
+    return sweep_cells.cached(Path(cache_path), compute, save=lambda ref, p: torch.save(ref, p),
+                              load=lambda p: torch.load(p, weights_only=False))
 
 
 def _finite_parameters(module: torch.nn.Module) -> bool:
@@ -204,7 +212,7 @@ def prepare_cell(cfg: dict) -> tuple[dict, object, int | None, Path, int, bool]:
     return row, data, lag, path, seed, True
 
 
-def evaluate_cell(cfg: dict, row: dict, actor, data) -> dict:
+def evaluate_cell(cfg: dict, row: dict, actor, data, dataset_path: Path) -> dict:
     """The cell's row completed with the trained ``actor``'s evaluation (or its divergence)."""
     method, seed = cfg["method"], int(cfg["seed"])
     if not _finite_parameters(actor):
@@ -218,10 +226,13 @@ def evaluate_cell(cfg: dict, row: dict, actor, data) -> dict:
                                             int(cfg["num_trajectories"]), seed)
     row["eval_seed"] = eval_seed
     start = time.perf_counter()
+    confounding_json = json.dumps(dict(spec.confounding) if spec.confounding else None, sort_keys=True)
+    options = {"episodes": int(cfg["eval_episodes"]), "eval_seed": eval_seed, "max_steps": int(cfg["max_steps"]),
+               "confounding": confounding_json, "expert": sweep_cells.expert_fingerprint(cfg["env"], cfg["env_kwargs"])}
+    cache = sweep_cells.derived_path(dataset_path, f"expert_reference_N{data.shape[0]}_seed{seed}.pt", options)
     reference = shared_expert_reference(cfg["env"], json.dumps(dict(cfg["env_kwargs"]), sort_keys=True),
                                         int(cfg["eval_episodes"]), eval_seed, int(cfg["max_steps"]),
-                                        json.dumps(dict(spec.confounding) if spec.confounding else None,
-                                                   sort_keys=True))
+                                        confounding_json, str(cache))
     try:
         result = evaluate_policy(actor, cfg["env"], expert=expert, episodes=int(cfg["eval_episodes"]),
                                  seed=eval_seed, confounding=spec.confounding, env_kwargs=cfg["env_kwargs"],
@@ -253,7 +264,7 @@ def learn_and_evaluate(cfg: dict) -> dict:
         actor, _ = train_policy(method, data, lag=lag, env_name=cfg["env"], cfg=cfg, seed=seed,
                                 env_kwargs=cfg["env_kwargs"], bc_policy=pi_1, progress=False)
     row["train_s"] = time.perf_counter() - start
-    return evaluate_cell(cfg, row, actor, data)
+    return evaluate_cell(cfg, row, actor, data, path)
 
 
 def bc_policies(cfgs: list[dict], datas: list, paths: list[Path], seeds: list[int]) -> list:
@@ -303,7 +314,7 @@ def learn_and_evaluate_seeds(cfgs: list[dict]):
             continue
         eval_start = time.perf_counter()
         row = {**row, "train_s": train_s, "trained_with_seeds": seeds}  # one ensemble; train_s its share
-        row = evaluate_cell(cfgs[i], row, trained[i], data)
+        row = evaluate_cell(cfgs[i], row, trained[i], data, prepared[i][3])
         yield {**row, "wall_s": shared + time.perf_counter() - eval_start}
 
 

@@ -69,6 +69,9 @@ def test_policy_cells_share_the_dataset_and_bc_policy_and_resume(tmp_path, compo
     # DoubIL rolled out the BC policy that the BC cell cached (same dataset, N, seed, settings, code).
     (derived,) = [p for p in (tmp_path / "data" / "Linear").iterdir() if p.name.endswith(".derived")]
     assert len(list(derived.glob("bc_N10_seed0_*.pt"))) == 1
+    # ... and was scored against the expert rollouts the BC cell saved (the same episodes, the same numbers)
+    assert len(list(derived.glob("expert_reference_N10_seed0_*.pt"))) == 1
+    assert (doubil["J_expert"], doubil["eval_seed"]) == (bc["J_expert"], bc["eval_seed"])
     assert rows_in(tmp_path / "results" / "policy" / "quick" / "Linear")["confounded_bc_N10_seed0"] == bc
     again = sweep_policy.main(compose_config("sweep_policy", *common, "method=doubil", plain=False))
     assert again == doubil  # finished: returned, not recomputed (same "created" stamp)
