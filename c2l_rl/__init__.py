@@ -88,6 +88,8 @@ _EXPORTS: dict[str, str] = {
     "DMLNuisances": "c2l_rl.objectives.dml",
     "fit_dml_nuisances": "c2l_rl.training.dml",
     "train_dml_il": "c2l_rl.training.dml",
+    "train_policies": "c2l_rl.training.ensemble",
+    "imitation_regime_curves": "c2l_rl.training.regime",
     "HistoryPolicy": "c2l_rl.policies",
     "add_history": "c2l_rl.policies",
     "history_frames": "c2l_rl.policies",

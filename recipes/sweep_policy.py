@@ -1,6 +1,9 @@
 """T2 — policy learning with BC, DoubIL, ResiduIL, C2L and C2L*, as a resumable Hydra multirun.
 
-One Hydra job is one cell ``(env, setting, method, N, seed)``: it loads (or collects once, for
+In a multirun (the profiles) one Hydra job is one ``(env, setting, method, N)`` for the profile's ``seeds``: it
+trains them as one seed ensemble (:func:`c2l_rl.train_policies`) and writes one row per seed, each the row the
+per-seed cell would write. Without ``seeds`` (a plain run with ``seed=``) a job is one cell
+``(env, setting, method, N, seed)``: it loads (or collects once, for
 every ``N`` and method of the sweep) the seed's dataset, takes its first ``N`` trajectories, runs
 Stage I when the method needs the found lag (C2L, C2L*, DML-IL; cached per dataset and ``N``; the
 oracle ``dml_il_true`` gets the true ``d - 1``), trains the

@@ -4,8 +4,9 @@ Each block ``<!-- BEGIN plot_results: profile=... envs=... mse_key=... -->`` ...
 ``outputs/sweeps`` (rows from uncommitted code left out), each ``<!-- BEGIN bench_stage1: ... -->`` block
 from ``benchmarks/results/stage1_gym.jsonl``, each ``bench_linear_systems`` block from
 ``benchmarks/results/linear_systems.jsonl``, each ``bench_instrument_strength`` block from
-``benchmarks/results/instrument_strength.jsonl`` and each ``bench_resampling_spread`` block from
-``benchmarks/results/resampling_spread.jsonl``; each is compared character for character, so a number in a
+``benchmarks/results/instrument_strength.jsonl``, each ``bench_resampling_spread`` block from
+``benchmarks/results/resampling_spread.jsonl`` and each ``bench_stage2_regime`` block from
+``benchmarks/results/stage2_regime.jsonl``; each is compared character for character, so a number in a
 generated table cannot drift from the rows it came from.
 """
 from __future__ import annotations
@@ -15,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_instrument_strength, bench_linear_systems, bench_resampling_spread, bench_stage1
+from benchmarks import (bench_instrument_strength, bench_linear_systems, bench_resampling_spread, bench_stage1,
+                        bench_stage2_regime)
 from c2l_rl._markdown import read_block
 from recipes import plot_results
 
@@ -31,6 +33,7 @@ BENCHMARKS = {
                                              bench_instrument_strength.read_rows),
     bench_resampling_spread.BLOCK_SOURCE: (bench_resampling_spread.RESULTS_MD_BLOCKS,
                                            bench_resampling_spread.read_rows),
+    bench_stage2_regime.BLOCK_SOURCE: (bench_stage2_regime.RESULTS_MD_BLOCKS, bench_stage2_regime.read_rows),
 }
 BENCH_BLOCKS = [(source, name) for source in BENCHMARKS
                 for name in re.findall(rf"<!-- BEGIN {source}: (.+?) -->", RESULTS_MD.read_text())]
