@@ -72,3 +72,12 @@ def test_splice_block_replaces_only_the_block(tmp_path):
     path.write_text("no markers\n")
     with pytest.raises(ValueError, match="exactly one"):
         plot_results.splice_block(path, name, "x")
+
+
+def test_stage2_diagnosis_block_matches_its_rows():
+    source = bench_stage2_regime.BLOCK_SOURCE
+    for name, build in bench_stage2_regime.RESULTS_MD_BLOCKS.items():
+        path = ROOT / "benchmarks" / "results" / "stage2_diagnosis.md"
+        assert read_block(path, name, source=source) == build(bench_stage2_regime.read_rows()), (
+            f"{path.name} block {name!r} is stale: run python benchmarks/bench_stage2_regime.py report "
+            "--results-md RESULTS.md benchmarks/results/stage2_diagnosis.md")

@@ -4,16 +4,18 @@ The losses follow torchrl's ``BCLoss`` conventions: networks are TensorDict modu
 the (valid rows of the) input tensordict, so an actor may read several entries (e.g. a
 multi-key observation) and may be a ``ProbabilisticActor``; plain ``nn.Module`` networks are
 wrapped and fed the entry the loss's key names. Every loss masks the same way: a step counts
-when ``iv_mask`` (written by :class:`~c2l_rl.IVFinder`) and, when present,
-``("collector", "mask")`` are both True. Padded or out-of-lag rows are dropped before any
-network sees them, so NaN there cannot reach the gradients.
+when ``iv_mask`` (written by :class:`~c2l_rl.IVFinder`) is True and so are the padding masks that
+torchrl's :attr:`~torchrl.objectives.LossModule.loss_mask_key` names (``"auto"``, the default:
+the loss's ``mask`` entry, ``("collector", "mask")``, and ``"shifted_valid"``, each when present;
+a key: that entry, required; ``None``: no padding mask). Padded or out-of-lag rows are dropped
+before any network sees them, so NaN there cannot reach the gradients.
 
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from c2l_rl.objectives._common import reduce_elements, valid_mask
     >>> td = TensorDict(iv_mask=torch.tensor([True, False, True]), batch_size=[3])
-    >>> valid = valid_mask(td, "iv_mask", ("collector", "mask"))
+    >>> valid = valid_mask(td, "iv_mask", [(("collector", "mask"), False)])
     >>> elements = torch.tensor([[1.0], [3.0]])  # the two valid steps
     >>> reduce_elements(elements, valid, "mean")
     tensor(2.)
@@ -31,6 +33,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives.common import AUTO_LOSS_MASK_KEYS
 
 __all__ = [
     "REDUCTIONS",
@@ -41,6 +44,7 @@ __all__ = [
     "check_prediction",
     "check_reduction",
     "float_inputs",
+    "loss_mask_entries",
     "get_entry",
     "output_key",
     "raise_non_finite",
@@ -131,16 +135,41 @@ def get_entry(tensordict: TensorDictBase, key: NestedKey, name: str, meaning: st
     return value
 
 
-def valid_mask(tensordict: TensorDictBase, iv_mask_key: NestedKey, mask_key: NestedKey) -> torch.Tensor:
-    """``iv_mask & ("collector", "mask")`` with the tensordict's batch shape; fails on no valid step."""
+def loss_mask_entries(loss, mask_key: NestedKey) -> list[tuple[NestedKey, bool]]:
+    """The padding masks a loss applies, as ``(key, required)``, from torchrl's ``loss_mask_key``.
+
+    ``"auto"`` (torchrl's default) looks for the loss's own ``mask`` entry (``mask_key``, routed by
+    ``set_keys(mask=...)``) and torchrl's :data:`~torchrl.objectives.common.AUTO_LOSS_MASK_KEYS`, each
+    optional; a key names the single entry to use (it must be present); ``None`` disables padding
+    masks (``iv_mask`` still applies: a step without an instrument has no moment).
+    """
+    chosen = loss.loss_mask_key
+    if chosen is None:
+        return []
+    if isinstance(chosen, str) and chosen == "auto":
+        return [(key, False) for key in dict.fromkeys((mask_key, *AUTO_LOSS_MASK_KEYS))]
+    return [(chosen, True)]
+
+
+def valid_mask(tensordict: TensorDictBase, iv_mask_key: NestedKey, mask_entries=()) -> torch.Tensor:
+    """``iv_mask`` AND the ``(key, required)`` padding masks, with the tensordict's batch shape.
+
+    Fails on a missing required mask, a non-bool or misshapen mask, and a batch with no valid step.
+    """
     shape = tensordict.batch_size
     iv_mask = get_entry(
         tensordict, iv_mask_key, "iv_mask", "True where the instrument exists; annotate the data with c2l_rl.IVFinder"
     )
     masks = {"iv_mask": iv_mask}
-    collector_mask = tensordict.get(mask_key, default=None)
-    if collector_mask is not None:
-        masks["mask"] = collector_mask
+    for key, required in mask_entries:
+        m = tensordict.get(key, default=None)
+        if m is None and required:
+            raise KeyError(
+                f"loss_mask_key names {key!r}, but the input has no such entry. Add it, or set "
+                "loss.loss_mask_key = 'auto' (the masks present) or None (no padding mask)."
+            )
+        if m is not None:
+            masks[str(key)] = m
     valid = None
     for name, m in masks.items():
         if m.dtype != torch.bool:
@@ -152,7 +181,7 @@ def valid_mask(tensordict: TensorDictBase, iv_mask_key: NestedKey, mask_key: Nes
         valid = m if valid is None else valid & m
     if not bool(valid.any()):
         raise ValueError(
-            "The batch has no valid step (iv_mask & collector mask are all False): every step lies "
+            "The batch has no valid step (iv_mask & the padding masks are all False): every step lies "
             "within the lag of its trajectory start or is padding. Check the lag against the "
             "trajectory lengths, or sample larger batches."
         )

@@ -51,11 +51,14 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives.common import LossModule
 
-from c2l_rl.objectives.minimax import (
+from c2l_rl.objectives._common import (
     as_tensordict_network,
     call_network,
+    check_reduction,
     get_entry,
+    loss_mask_entries,
     output_key,
+    reduce_elements,
     valid_mask,
 )
 from c2l_rl.policies.history import HISTORY_KEY, HISTORY_MASK_KEY, HistoryPolicy
@@ -325,13 +328,16 @@ class DMLIVLoss(LossModule):
         num_samples: ``M``, sampled histories per step. Defaults to 8.
         unbiased: use the U-statistic of the squared moment (needs ``M >= 2``). Defaults to True.
         seed: seeds the history sampler (``None``: torch's global generator).
+        reduction: ``"mean"`` (default, over valid steps and action dimensions), ``"sum"``, or
+            ``"none"`` (``[*B, da]`` per-step losses, zero on invalid steps), as torchrl's losses.
 
     Input entries (rename with :meth:`set_keys`): ``action`` ``a_t``; ``iv_observation`` ``z = s_{t-k}``
     (written by :class:`~c2l_rl.IVFinder` with the nuisances' lag; ``iv_lag`` is checked when present);
     ``fold`` (``"dml_fold"``, the step's trajectory fold); ``iv_mask`` (required), ``mask``
-    (``("collector", "mask")``) and ``history_mask`` (from :func:`~c2l_rl.policies.add_history`), used
-    when present; ``history`` (the recorded window, ``"observation_history"``, or ``"observation"`` for
-    ``H = 1``), read only by ``score="orthogonal"``. Works on ``[N, T]`` and flat ``[M]`` batches.
+    (``("collector", "mask")``; padding masks follow torchrl's :attr:`loss_mask_key`) and ``history_mask``
+    (from :func:`~c2l_rl.policies.add_history`), used when present; ``history`` (the recorded window,
+    ``"observation_history"``, or ``"observation"`` for ``H = 1``), read only by ``score="orthogonal"``.
+    Works on ``[N, T]`` and flat ``[M]`` batches.
 
     Outputs: ``loss_actor``; detached ``moment_mse`` (mean ``|g(z) - pi_bar|^2``, the plug-in DML
     objective) and ``sample_variance`` (mean over steps of ``Var_m pi(h~^m)``).
@@ -387,8 +393,9 @@ class DMLIVLoss(LossModule):
     target_actor_network_params: TensorDictParams
 
     def __init__(self, actor: nn.Module, nuisances: DMLNuisances, *, score: str = "dml", num_samples: int = 8,
-                 unbiased: bool = True, seed: int | None = None):
+                 unbiased: bool = True, seed: int | None = None, reduction: str = "mean"):
         super().__init__()
+        self.reduction = check_reduction(reduction)
         if not isinstance(nuisances, DMLNuisances):
             raise ValueError(
                 f"nuisances must be a fitted DMLNuisances (c2l_rl.training.dml.fit_dml_nuisances); got "
@@ -428,7 +435,7 @@ class DMLIVLoss(LossModule):
 
     def _valid(self, tensordict: TensorDictBase) -> torch.Tensor:
         keys = self.tensor_keys
-        valid = valid_mask(tensordict, keys.iv_mask, keys.mask)
+        valid = valid_mask(tensordict, keys.iv_mask, loss_mask_entries(self, keys.mask))
         history_mask = tensordict.get(keys.history_mask, None)
         if history_mask is not None:
             valid = valid & history_mask.reshape(valid.shape).bool()
@@ -498,10 +505,11 @@ class DMLIVLoss(LossModule):
         if self.unbiased:
             squared = squared - variance / self.num_samples
         if self.score == "orthogonal":
-            loss = (2 * (g - mean_pred) * (action - observed_pred) - squared).mean()
+            elements = 2 * (g - mean_pred) * (action - observed_pred) - squared
         else:
-            loss = squared.mean()
-        if not bool(torch.isfinite(loss)):
+            elements = squared
+        loss = reduce_elements(elements, valid, self.reduction)
+        if not bool(torch.isfinite(loss).all()):
             raise ValueError("The DML loss is not finite although the inputs are: the actor produced NaN/inf "
                              "(diverged training? try a smaller learning rate).")
         out = TensorDict(

@@ -32,6 +32,7 @@ from c2l_rl.objectives._common import (
     raise_non_finite,
     reduce_elements,
     select_valid,
+    loss_mask_entries,
     valid_mask,
 )
 
@@ -54,7 +55,8 @@ class MinimaxIVLoss(LossModule):
       + discriminator_penalty * ||f(Z)||_F`` (the adversary maximises ``L``, so its loss is
       the negated objective; no ``maximize`` flag is needed in its optimiser).
 
-    Means run over the valid steps (``iv_mask`` and ``("collector", "mask")``) and over the
+    Means run over the valid steps (``iv_mask`` and the padding masks of torchrl's :attr:`loss_mask_key`,
+    by default ``("collector", "mask")``) and over the
     action dimensions, as in Swamy et al.'s ResiduIL, so their hyperparameters carry
     over: ``discriminator_penalty=1e-3`` on the Frobenius norm of the batch of adversary
     outputs (which grows with the batch size, as theirs), optimistic Adam for both players,
@@ -215,7 +217,7 @@ class MinimaxIVLoss(LossModule):
         if self._discriminator.plain:
             get_entry(tensordict, keys.iv_observation, "iv_observation",
                       "the instrument s_{t-k}; annotate the data with c2l_rl.IVFinder")
-        valid = valid_mask(tensordict, keys.iv_mask, keys.mask)
+        valid = valid_mask(tensordict, keys.iv_mask, loss_mask_entries(self, keys.mask))
         actor_keys, disc_keys = self._actor_keys(), self._discriminator_keys()
         td = select_valid(tensordict, valid, [keys.action, *actor_keys, *disc_keys])
         action = td.get(keys.action)

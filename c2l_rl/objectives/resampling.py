@@ -25,6 +25,7 @@ from c2l_rl.objectives._common import (
     raise_non_finite,
     reduce_elements,
     select_valid,
+    loss_mask_entries,
     valid_mask,
 )
 
@@ -87,7 +88,8 @@ class ResamplingIVLoss(LossModule):
 
     Input entries (rename with :meth:`set_keys`): ``action`` (``[*B, da]``),
     ``resampled_observation`` (``[*B, S, ds]``), ``iv_mask`` (``[*B]``, required), ``mask``
-    (``("collector", "mask")``, optional), and the actor's other inputs.
+    (``("collector", "mask")``, optional), and the actor's other inputs. Padding masks follow
+    torchrl's :attr:`loss_mask_key` (``"auto"``, a key, or ``None``).
     Outputs ``loss_actor`` and the detached ``resampled_mse`` (the ``"mse"`` loss, for monitoring).
 
     Examples:
@@ -183,7 +185,7 @@ class ResamplingIVLoss(LossModule):
             tensordict, keys.resampled_observation, "resampled_observation",
             "states resampled from the instrument; create them with c2l_rl.resample_from_iv",
         )
-        valid = valid_mask(tensordict, keys.iv_mask, keys.mask)
+        valid = valid_mask(tensordict, keys.iv_mask, loss_mask_entries(self, keys.mask))
         if resampled.ndim != valid.ndim + 2 or resampled.shape[: valid.ndim] != valid.shape:
             raise ValueError(
                 f"resampled_observation must have shape [*batch, S, ds] with batch {tuple(valid.shape)}, "
