@@ -73,7 +73,7 @@ def table_row(env_name: str, record: dict, result: dict, command: str) -> str:
 
 def run(cfg: dict) -> dict:
     """Evaluates the expert of ``cfg["env"]``; returns ``{"J_expert": ..., "J_random": ...}``."""
-    env_name = cfg["env"]
+    env_name = utils.require_option(cfg, "env", "env", "evaluate_expert")
     if int(cfg["episodes"]) < 1 or int(cfg["max_steps"]) < 1:
         raise ValueError(f"episodes and max_steps must be >= 1, got {cfg['episodes']} and {cfg['max_steps']}.")
     torch.set_num_threads(1)

@@ -300,6 +300,7 @@ class Trainer:
 def run(cfg: dict | DictConfig) -> Trainer | None:
     """Trains (or, with ``export_only``, exports) the expert of ``cfg["expert"]``; returns the trainer."""
     cfg = OmegaConf.create(utils.to_dict(cfg))
+    utils.require_option(cfg, "expert", "expert", "train_expert")
     torch.set_num_threads(int(cfg.threads))
     utils.quiet_library_logs()
     expert = cfg.expert

@@ -60,6 +60,15 @@ CONFIG_DIR = RECIPES_DIR / "config"
 CODE_PATHS = ("c2l_rl", "recipes", "pyproject.toml")
 
 
+def require_option(cfg: Mapping, key: str, group: str, recipe: str):
+    """``cfg[key]``, or a ``ValueError`` naming the ``group=<option>`` the recipe needs and its options."""
+    value = cfg.get(key) if isinstance(cfg, Mapping) else None
+    if value is None:
+        options = ", ".join(sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml")))
+        raise ValueError(f"recipes/{recipe}.py needs {group}=<name>, one of: {options}.")
+    return value
+
+
 def code_version() -> str:
     """``c2l_rl <version> @ <git describe>``, with ``+dirty`` when :data:`CODE_PATHS` hold uncommitted changes.
 

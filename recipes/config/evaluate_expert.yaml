@@ -4,7 +4,7 @@
 #   python recipes/evaluate_expert.py env=AntBullet export=true write=true # export runs/<env>/best_actor.pt first
 defaults:
   - _self_
-  - env: ???          # a gym env with a shipped expert (config/env/<name>.yaml), e.g. HalfCheetahBullet
+  - env: null         # required: a gym env with a shipped expert (config/env/<name>.yaml), e.g. env=HalfCheetahBullet
   - override hydra/job_logging: stdout
 
 episodes: 20

@@ -6,7 +6,7 @@
 #   python recipes/train_expert.py expert=AntBullet export_only=true         # copy the best actor into the package
 defaults:
   - _self_
-  - expert: ???
+  - expert: null       # required: expert=<env> (config/expert/<env>.yaml)
   - logger: csv
   - override hydra/job_logging: stdout
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from c2l_rl import load_demonstration_metadata, load_demonstrations, save_demonstrations
-from recipes import c2l, collect_demos, find_iv, imitate, train_expert, utils
+from recipes import c2l, collect_demos, evaluate_expert, find_iv, imitate, train_expert, utils
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -40,6 +40,23 @@ def test_every_recipe_config_composes_without_the_removed_stage1_knobs(compose_c
     cfg = compose_config(name, *RECIPE_CONFIGS[name])
     keys = set(_keys(cfg))
     assert not keys & {"stage1_defaults", "group_steps", "aggregate", "inherit"}, keys
+
+
+@pytest.mark.slow
+def test_every_recipes_help_works_bare():
+    procs = {name: subprocess.Popen([sys.executable, str(ROOT / "recipes" / f"{name}.py"), "--help"], cwd=ROOT,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for name in sorted(RECIPE_CONFIGS)}
+    for name, proc in procs.items():
+        output, _ = proc.communicate(timeout=300)
+        assert proc.returncode == 0 and "== Config ==" in output, f"{name} --help: {output[-2000:]}"
+
+
+@pytest.mark.parametrize(("name", "group"), [("train_expert", "expert"), ("evaluate_expert", "env")])
+def test_a_recipe_without_its_required_group_names_it_and_its_options(compose_config, name, group):
+    module = {"train_expert": train_expert, "evaluate_expert": evaluate_expert}[name]
+    with pytest.raises(ValueError, match=rf"needs {group}=<name>, one of: AntBullet, .*HalfCheetahBullet"):
+        module.run(compose_config(name))
 
 
 def test_env_groups_set_per_env_defaults_and_overrides_apply(compose_config):

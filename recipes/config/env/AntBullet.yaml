@@ -12,9 +12,11 @@ discriminator:
 train:
   steps: 20000
   lr: 3.0e-4
-  weight_decay: 5.0e-3
+  weight_decay: 5.0e-4  # the held-out imitation-loss choice on calibration data (benchmarks/bench_stage2_regime.py,
+                        # benchmarks/results/stage2_diagnosis.md); it was 5e-3, which capped BC on clean data
 minimax:
   lr: 1.0e-3           # the held-out-violation choice (config/stage2.yaml)
+  weight_decay: 5.0e-3  # the game's players keep the former regularisation until the game's own diagnosis
   discriminator_penalty: 1.0e-3
 resampling:
   batch_size: 32      # pybullet envs in the rollout SerialEnv: each holds its own physics server (~20 MB) and
