@@ -7,13 +7,15 @@ left readable by everyone (``0o644``), like a plain ``open(..., "w")`` under the
 Examples:
     >>> import json, tempfile, pathlib, torch
     >>> from c2l_rl._io import torch_save_atomic, write_json_atomic
-    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = pathlib.Path(tmp.name)
     >>> path = write_json_atomic(folder / "rows" / "row.json", {"seed": 1, "J": torch.tensor(2.5)})
     >>> json.loads(path.read_text())
     {'J': 2.5, 'seed': 1}
     >>> _ = torch_save_atomic({"w": torch.zeros(2)}, folder / "ckpt.pt")
     >>> torch.load(folder / "ckpt.pt")["w"].tolist()
     [0.0, 0.0]
+    >>> tmp.cleanup()
 """
 from __future__ import annotations
 
@@ -97,12 +99,14 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
     Examples:
         >>> import tempfile, pathlib
         >>> from c2l_rl._io import append_jsonl, read_jsonl
-        >>> path = pathlib.Path(tempfile.mkdtemp()) / "rows.jsonl"
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = pathlib.Path(tmp.name) / "rows.jsonl"
         >>> read_jsonl(path)
         []
         >>> append_jsonl(path, {"seed": 0}); append_jsonl(path, {"seed": 1})
         >>> read_jsonl(path)
         [{'seed': 0}, {'seed': 1}]
+        >>> tmp.cleanup()
     """
     path = Path(path)
     if not path.exists():

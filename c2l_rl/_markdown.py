@@ -7,12 +7,14 @@ block from the committed rows and compare it character for character (``tests/te
 Examples:
     >>> import pathlib, tempfile
     >>> from c2l_rl._markdown import block_markers, read_block, splice_block
-    >>> path = pathlib.Path(tempfile.mkdtemp()) / "R.md"
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> path = pathlib.Path(tmp.name) / "R.md"
     >>> begin, end = block_markers("size", source="bench")
     >>> _ = path.write_text(f"prose\\n{begin}\\nold\\n{end}\\nmore prose\\n")
     >>> splice_block(path, "size", "| a |\\n", source="bench")
     >>> read_block(path, "size", source="bench")
     '| a |\\n'
+    >>> tmp.cleanup()
 """
 from __future__ import annotations
 

@@ -20,6 +20,7 @@ import hydra
 import torch
 
 from c2l_rl import format_summary, save_demonstrations, summarize_demonstrations
+from c2l_rl.data.storage import check_destination
 
 if __package__:  # python -m recipes.collect_demos, or imported as recipes.collect_demos
     from . import utils
@@ -38,8 +39,7 @@ def run(cfg: dict) -> Path:
     torch.set_num_threads(1)
     utils.quiet_library_logs()
     out = Path(cfg["out"]) if cfg["out"] else default_out(cfg)
-    if out.exists() and not cfg["overwrite"]:
-        raise ValueError(f"{out} exists; pass overwrite=true or another out=.")
+    check_destination(out, overwrite=bool(cfg["overwrite"]))  # before collecting, not after
     confounding = utils.confounding(cfg)
     print(f"collecting {cfg['num_trajectories']} trajectories of {cfg['env']} (<= {cfg['max_steps']} steps), "
           f"confounding {confounding}")

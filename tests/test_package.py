@@ -95,3 +95,9 @@ def test_code_version_names_the_package_and_refuses_bad_paths():
     for bad in ((), ["c2l_rl"], ("",)):
         with pytest.raises(ValueError, match="non-empty tuple of git pathspecs"):
             code_version(bad)
+
+
+def test_no_docstring_example_leaves_a_temporary_folder_behind():
+    """Examples make folders with ``tempfile.TemporaryDirectory()`` and clean them up, never ``mkdtemp()``."""
+    offenders = [str(path.relative_to(ROOT)) for path in PACKAGE.rglob("*.py") if "mkdtemp(" in path.read_text()]
+    assert not offenders, f"use TemporaryDirectory() (and .cleanup()) in these examples: {offenders}"

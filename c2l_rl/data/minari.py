@@ -44,11 +44,12 @@ Examples:
     >>> expert = make_env("Linear").base_env.expert_policy()
     >>> data = collect_demonstrations("Linear", expert, 3, max_steps=8, seed=0,
     ...                               confounding=dict(duration=2, scale=0.5))
-    >>> root = tempfile.mkdtemp()
-    >>> _ = to_minari(data, "c2l/linear-v0", env_name="Linear", root=root)
-    >>> back = from_minari("c2l/linear-v0", root=root)
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> _ = to_minari(data, "c2l/linear-v0", env_name="Linear", root=tmp.name)
+    >>> back = from_minari("c2l/linear-v0", root=tmp.name)
     >>> back.shape, bool((back == data).all())
     (torch.Size([3, 8]), True)
+    >>> tmp.cleanup()
 """
 from __future__ import annotations
 
@@ -377,12 +378,13 @@ def to_minari(
         >>> from c2l_rl.data.collection import collect_demonstrations
         >>> data = collect_demonstrations("Linear", make_env("Linear").base_env.expert_policy(), 2, max_steps=5,
         ...                               seed=0, confounding=dict(duration=2, scale=0.5))
-        >>> dataset = to_minari(data, "c2l/linear-v0", env_name="Linear", metadata={"seed": 0},
-        ...                     root=tempfile.mkdtemp())
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> dataset = to_minari(data, "c2l/linear-v0", env_name="Linear", metadata={"seed": 0}, root=tmp.name)
         >>> dataset.total_episodes, sorted(dataset[0].infos)[:3]
         (2, ['confounder', 'confounder_history', 'confounding_noise'])
         >>> dataset.storage.metadata["c2l_rl"]["metadata"]
         {'seed': 0}
+        >>> tmp.cleanup()
     """
     minari = _import_minari()
     if not isinstance(dataset_id, str) or not _DATASET_ID.match(dataset_id):
@@ -547,7 +549,8 @@ def _open(dataset, root) -> tuple[list[_Episode], dict]:
         path = Path(dataset).expanduser()
         data_dir = next((d for d in (path / "data", path) if (d / "metadata.json").is_file()), None)
         if data_dir is not None:
-            dataset = minari.MinariDataset(data_dir)
+            with _unreadable_as_value_error(str(dataset), data_dir):
+                dataset = minari.MinariDataset(data_dir)
         elif isinstance(dataset, str) and _DATASET_ID.match(dataset):
             with _datasets_root(root):
                 from minari.storage.datasets_root_dir import get_dataset_path
@@ -558,7 +561,8 @@ def _open(dataset, root) -> tuple[list[_Episode], dict]:
                         f"No local Minari dataset {dataset!r} under {get_dataset_path()} (nothing is downloaded); "
                         f"local datasets: {local or 'none'}. Pass a path, root=..., or a minari.MinariDataset."
                     )
-                dataset = minari.load_dataset(dataset, download=False)
+                with _unreadable_as_value_error(dataset, get_dataset_path(dataset) / "data"):
+                    dataset = minari.load_dataset(dataset, download=False)
         else:
             raise ValueError(
                 f"{str(dataset)!r} is neither a Minari dataset folder (no metadata.json in it or in its data/) nor a "
@@ -569,10 +573,24 @@ def _open(dataset, root) -> tuple[list[_Episode], dict]:
             "dataset must be a local Minari dataset id, a path, a minari.MinariDataset or a torchrl "
             f"MinariExperienceReplay; got {type(dataset).__name__}."
         )
-    metadata = dataset.storage.metadata
-    facts = {"source": "minari", "dataset_id": dataset.id, "card": metadata.get(_CARD_KEY),
-             "description": metadata.get("description")}
-    return [_episode_from_minari(e) for e in dataset.iterate_episodes()], facts
+    with _unreadable_as_value_error(dataset.id, getattr(dataset.storage, "data_path", None)):
+        metadata = dataset.storage.metadata
+        facts = {"source": "minari", "dataset_id": dataset.id, "card": metadata.get(_CARD_KEY),
+                 "description": metadata.get("description")}
+        return [_episode_from_minari(e) for e in dataset.iterate_episodes()], facts
+
+
+@contextlib.contextmanager
+def _unreadable_as_value_error(name: str, folder):
+    """h5py's bare ``OSError`` on a corrupted or truncated file, as a ``ValueError`` naming the dataset."""
+    try:
+        yield
+    except OSError as err:
+        where = f" in {folder}" if folder is not None else ""
+        raise ValueError(
+            f"Cannot read the Minari dataset {name!r}{where}: {err}. Its data file is corrupted or truncated; "
+            "write it again (to_minari(..., overwrite=True)) or restore it from its source."
+        ) from err
 
 
 def _default_mapping(card, episodes: list[_Episode]) -> tuple[dict, str | None]:
@@ -732,10 +750,12 @@ def from_minari(
         >>> from c2l_rl.data.collection import collect_demonstrations
         >>> data = collect_demonstrations("Linear", make_env("Linear").base_env.expert_policy(), 2, max_steps=5,
         ...                               seed=0, confounding=dict(duration=2, scale=0.5))
-        >>> folder = to_minari(data, "c2l/linear-v0", root=tempfile.mkdtemp()).storage.data_path
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> folder = to_minari(data, "c2l/linear-v0", root=tmp.name).storage.data_path
         >>> back, meta = from_minari(folder, return_metadata=True)
         >>> meta["has_sim_state"], back["sim_state"].shape
         (True, torch.Size([2, 5, 5]))
+        >>> tmp.cleanup()
     """
     episodes, facts = _open(dataset, root)
     if not episodes:

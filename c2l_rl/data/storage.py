@@ -47,6 +47,7 @@ from c2l_rl.data.minari import to_minari
 __all__ = [
     "FORMATS",
     "METADATA_FILE",
+    "check_destination",
     "load_demonstration_metadata",
     "load_demonstrations",
     "save_demonstrations",
@@ -68,6 +69,32 @@ def _versions() -> dict:
         "gymnasium": gymnasium.__version__,
         "numpy": numpy.__version__,
     }
+
+
+def check_destination(path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """``path`` as a ``Path`` if :func:`save_demonstrations` may write there, else a ``ValueError``.
+
+    A new path is fine; an existing one needs ``overwrite`` and must be a demonstrations directory (nothing
+    else is ever deleted). Call it before collecting, so a bad destination fails before the work.
+
+    Examples:
+        >>> import tempfile
+        >>> root = tempfile.TemporaryDirectory()
+        >>> check_destination(Path(root.name) / "new").name
+        'new'
+        >>> check_destination(root.name, overwrite=True)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: ... exists and is not a demonstrations directory; refusing to delete it.
+        >>> root.cleanup()
+    """
+    path = Path(path)
+    if path.exists():
+        if not overwrite:
+            raise ValueError(f"{path} exists; pass overwrite=True to replace it.")
+        if not (path / METADATA_FILE).exists():
+            raise ValueError(f"{path} exists and is not a demonstrations directory; refusing to delete it.")
+    return path
 
 
 def save_demonstrations(
@@ -115,11 +142,7 @@ def save_demonstrations(
         json.dumps(meta, allow_nan=False)
     except (TypeError, ValueError) as err:
         raise ValueError(f"metadata must be JSON-serialisable (no NaN/inf): {err}") from None
-    if path.exists():
-        if not overwrite:
-            raise ValueError(f"{path} exists; pass overwrite=True to replace it.")
-        if not (path / METADATA_FILE).exists():
-            raise ValueError(f"{path} exists and is not a demonstrations directory; refusing to delete it.")
+    check_destination(path, overwrite=overwrite)
     record = {
         "format": _FORMAT_TAG,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -32,7 +32,7 @@ from c2l_rl.envs.gym import ensure_registered, make_gym
 from c2l_rl.envs.linear import LinearSystemEnv
 from c2l_rl.validation import check_int, check_seed
 
-__all__ = ["ENV_NAMES", "GYM_PREFIX", "EnvInfo", "env_info", "make_base_env", "make_env"]
+__all__ = ["ENV_NAMES", "GYM_PREFIX", "EnvInfo", "benchmark_name", "env_info", "make_base_env", "make_env"]
 
 #: Prefix of :func:`make_env` names that wrap any registered gymnasium id.
 GYM_PREFIX = "gym:"
@@ -113,6 +113,24 @@ def env_info(name: str) -> EnvInfo:
             f"Unknown env {name!r}; valid names are {', '.join(ENV_NAMES)}, or '{GYM_PREFIX}<id>' for any "
             "registered gymnasium env with continuous actions."
         ) from None
+
+
+def benchmark_name(name: str) -> str:
+    """The benchmark name of an env spelling: ``"gym:<id>"`` of a benchmark's own gymnasium id (with its
+    default kwargs) is that benchmark; every other valid name is returned as given.
+
+    Examples:
+        >>> benchmark_name("gym:HalfCheetahBulletEnv-v0"), benchmark_name("gym:HalfCheetah-v5")
+        ('HalfCheetahBullet', 'HalfCheetah-v5')
+        >>> benchmark_name("gym:LunarLander-v3")  # the discrete LunarLander is not LunarLanderContinuous
+        'gym:LunarLander-v3'
+    """
+    info = env_info(name)
+    if name.startswith(GYM_PREFIX):
+        for entry in _REGISTRY.values():
+            if entry.gym_id == info.gym_id and not entry.gym_kwargs:
+                return entry.name
+    return name
 
 
 def make_base_env(name: str, **kwargs: Any) -> EnvBase:

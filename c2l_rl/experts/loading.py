@@ -24,7 +24,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from c2l_rl.envs.linear import LinearSystemEnv
-from c2l_rl.envs.registry import ENV_NAMES, env_info
+from c2l_rl.envs.registry import ENV_NAMES, GYM_PREFIX, benchmark_name, env_info
 from c2l_rl.experts.networks import SquashedMeanPolicy, build_actor_mlp
 
 __all__ = ["WEIGHTS_DIR", "expert_names", "expert_record", "load_expert", "shipped_experts"]
@@ -50,6 +50,8 @@ def shipped_experts() -> list[str]:
 
 
 def _paths(env_name: str) -> tuple[Path, Path]:
+    if isinstance(env_name, str) and env_name.startswith(GYM_PREFIX):
+        env_name = benchmark_name(env_name)
     if env_name not in expert_names():
         raise ValueError(f"No trained expert for {env_name!r}; trained experts exist for "
                          f"{', '.join(shipped_experts())} (and 'Linear' has its LQR expert).")
@@ -84,7 +86,8 @@ def load_expert(env_name: str, **env_kwargs: Any) -> TensorDictModule:
     """The deterministic expert of a benchmark env as a TensorDict actor (``"observation"`` → ``"action"``).
 
     Args:
-        env_name: a gym benchmark with a shipped expert (:func:`shipped_experts`), or ``"Linear"``.
+        env_name: a gym benchmark with a shipped expert (:func:`shipped_experts`), also spelt
+            ``"gym:<its gymnasium id>"`` (e.g. ``"gym:HalfCheetah-v5"``), or ``"Linear"``.
         **env_kwargs: for ``"Linear"`` only, the kwargs of :class:`~c2l_rl.envs.linear.LinearSystemEnv`
             (``state_dim``, ``A``, ``B``, ``action_cost``...): the expert is that system's LQR controller.
 

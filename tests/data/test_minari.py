@@ -257,6 +257,17 @@ def test_nothing_is_downloaded_and_bad_inputs_are_explained(hopper_demos, tmp_pa
         to_minari(hopper_demos.exclude(("next", "reward")), "c2l/keys-v0")
 
 
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_a_corrupted_data_file_names_the_dataset_and_its_folder(hopper_demos, local_minari_root, damage):
+    to_minari(hopper_demos, "c2l/damaged-v0")
+    data_file = local_minari_root / "c2l" / "damaged-v0" / "data" / "main_data.hdf5"
+    content = data_file.read_bytes()
+    data_file.write_bytes(b"not an hdf5 file" * 64 if damage == "garbage" else content[: len(content) // 2])
+    for source in ("c2l/damaged-v0", local_minari_root / "c2l" / "damaged-v0"):
+        with pytest.raises(ValueError, match=r"Cannot read the Minari dataset .*damaged-v0.* corrupted or truncated"):
+            from_minari(source)
+
+
 def test_to_minari_other_root(hopper_demos, tmp_path):
     other = tmp_path / "elsewhere"
     to_minari(hopper_demos, "c2l/rooted-v0", root=other)

@@ -164,3 +164,13 @@ def test_shipped_expert_is_deterministic_and_batched(name):
     assert a1.shape[:2] == (4, 3)
     torch.testing.assert_close(a1, a2)
     assert not any(p.requires_grad for p in expert.parameters())
+
+
+def test_an_experts_gym_spelling_loads_the_same_expert():
+    obs = TensorDict(observation=torch.randn(3, 17), batch_size=[3])
+    for spelling in ("gym:HalfCheetah-v5", "HalfCheetah-v5"):
+        torch.testing.assert_close(load_expert(spelling)(obs.clone())["action"],
+                                   load_expert("HalfCheetah-v5")(obs.clone())["action"])
+    assert expert_record("gym:HalfCheetahBulletEnv-v0") == expert_record("HalfCheetahBullet")
+    with pytest.raises(ValueError, match="No trained expert for 'gym:LunarLander-v3'"):
+        load_expert("gym:LunarLander-v3")  # discrete LunarLander: not the continuous benchmark

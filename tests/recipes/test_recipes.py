@@ -187,8 +187,12 @@ def test_collect_demos_then_imitate_on_the_saved_dataset(compose_config, tmp_pat
     assert result["lag"] == 1 and math.isfinite(result["metrics"]["mse_clean"])
     assert (cfg["distribution"], cfg["scale"]) == ("laplace", 0.3)  # the evaluation uses the data's confounder
     assert set(torch.load(tmp_path / "pi.pt")) == {"module.weight", "module.bias"}
-    with pytest.raises(ValueError, match="exists; pass overwrite=true"):
+    with pytest.raises(ValueError, match="(?i)exists; pass overwrite=true"):
         collect_demos.run(compose_config("collect_demos", f"out={out}"))
+    # a folder that is not a dataset is refused before any collection, even with overwrite=true
+    monkeypatch.setattr(utils, "collect", lambda *a, **k: pytest.fail("collected before refusing"))
+    with pytest.raises(ValueError, match="is not a demonstrations directory"):
+        collect_demos.run(compose_config("collect_demos", f"out={tmp_path}", "overwrite=true"))
     # the env group sets Stage I's regression, so a dataset read under another env's group is refused
     with pytest.raises(ValueError, match="holds Linear demonstrations, but env=LunarLanderContinuous; pass env=Linear"):
         find_iv.run(compose_config("find_iv", "env=LunarLanderContinuous", f"data={out}", "plot=false"))
