@@ -8,15 +8,20 @@ Usage (a Hydra app; config ``recipes/config/c2l.yaml``, per-env defaults ``confi
     python recipes/c2l.py methods=[bc,doubil,residuil,c2l,c2l_star] train.steps=5000 logger=tensorboard
     python recipes/c2l.py --cfg job                         # print the composed config
 
-Logs (``logger=csv`` by default), the result rows (``results.json``) and Hydra's record of the
-config go to ``outputs/c2l/<env>_seed<seed>_<time>/``.
+Logs (``logger=csv`` by default), the result rows (``results.json``), the report (``c2l.log``, the console
+output with times) and Hydra's record of the config go to ``outputs/c2l/<env>_seed<seed>_<time>/``. A run whose
+config is refused leaves no folder behind.
 """
 from __future__ import annotations
 
+import logging
+import shutil
 import time
+from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 
 from c2l_rl import evaluate_policy, format_summary, lag_strength, load_expert, summarize_demonstrations
 from c2l_rl._io import write_json_atomic
@@ -27,6 +32,8 @@ if __package__:  # python -m recipes.c2l, or imported as recipes.c2l
     from . import utils
 else:  # python recipes/c2l.py: recipes/ is on sys.path
     import utils
+
+report = logging.getLogger("recipes.c2l")  # the run's report: console and c2l.log
 
 #: Evaluation columns of the comparison table (all of ``PolicyEvaluation.as_dict()`` goes to the logger).
 TABLE_METRICS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "J", "J_std", "J_normalized")
@@ -83,23 +90,25 @@ def run(cfg: dict) -> dict:
     data = utils.collect(env_name, int(cfg["num_trajectories"]), max_steps=int(cfg["max_steps"]), seed=seed,
                          confounding=confounding, num_envs=int(cfg["num_envs"]), env_kwargs=env_kwargs,
                          progress=cfg["progress"])
-    print(f"== Demonstrations: {env_name}, k-TCN d={cfg['duration']} {cfg['distribution']} scale={cfg['scale']}")
-    print(format_summary(summarize_demonstrations(data)))
+    report.info(f"== Demonstrations: {env_name}, k-TCN d={cfg['duration']} {cfg['distribution']} "
+                f"scale={cfg['scale']}")
+    report.info(format_summary(summarize_demonstrations(data)))
 
     # 2. Stage I: the nearest past state that passes the AB criterion (only if a method needs it).
     lag, calibrated = None, None
     if any(lag_source(m) == "stage1" for m in cfg["methods"]):
         search = utils.run_stage1(data, cfg, seed=seed)
         lag, calibrated = search.lag, search.calibrated
-        print(f"\n== Stage I: valid instrument s_(t-k) with k = {lag} "
+        report.info(f"\n== Stage I: valid instrument s_(t-k) with k = {lag} "
               f"(true nearest valid lag d-1 = {cfg['duration'] - 1})"
               + ("; the placebo check rejects, so do not trust this lag" if calibrated is False else ""))
-        print(search)
+        report.info(search)
     strength = instrument_strengths(data, lag)
     if strength:
-        print("\n== Instrument strength (canonical correlations of s_t with s_(t-k); a valid lag can still be weak)")
+        report.info("\n== Instrument strength (canonical correlations of s_t with s_(t-k); "
+                    "a valid lag can still be weak)")
         for k, values in strength.items():
-            print(f"   k = {k}{' (Stage I)' if k == lag else ''}: weakest {values['weakest']:.3f}, "
+            report.info(f"   k = {k}{' (Stage I)' if k == lag else ''}: weakest {values['weakest']:.3f}, "
                   f"median {values['median']:.3f}, Cragg-Donald {values['cragg_donald']:.1f}")
 
     # 3. Stage II: every requested method, then the evaluation against the clean expert.
@@ -109,7 +118,7 @@ def run(cfg: dict) -> dict:
     for method in cfg["methods"]:
         given_lag = utils.true_lag(cfg["duration"]) if lag_source(method) == "true" else lag
         if lag_source(method) == "stage1" and lag is None:
-            print(f"skipping {method}: Stage I rejected every lag, so there is no instrument to use")
+            report.info(f"skipping {method}: Stage I rejected every lag, so there is no instrument to use")
             continue
         actor, log = train_policy(method, data, lag=given_lag, env_name=env_name, cfg=cfg, seed=seed,
                                   env_kwargs=env_kwargs, bc_policy=bc_policy, logger=logger,
@@ -128,22 +137,36 @@ def run(cfg: dict) -> dict:
         rows.append(row)
         utils.log_scalars(logger, {**metrics, **row}, prefix=f"eval/{method}/")
 
-    print(f"\n== Stage II: policies vs the clean expert ({cfg['eval_episodes']} eval episodes, "
+    report.info(f"\n== Stage II: policies vs the clean expert ({cfg['eval_episodes']} eval episodes, "
           f"seed {cfg['eval_seed']})")
-    print(utils.format_table(rows))
+    report.info(utils.format_table(rows))
     seconds = time.perf_counter() - start
     peak_mb = utils.peak_memory_mb()
     record = {"command": utils.command_line(), "code": code, "lag": lag, "stage1_calibrated": calibrated,
               "iv_strength": {str(k): v for k, v in strength.items()}, "rows": rows,
               "wall_s": seconds, "peak_memory_mb": peak_mb, "config": cfg}
     write_json_atomic(log_dir / "results.json", utils.json_safe(record))
-    print(f"\ntotal wall time {seconds:.1f} s, peak memory {peak_mb:.0f} MiB; logs and results.json in {log_dir}")
+    report.info(f"\ntotal wall time {seconds:.1f} s, peak memory {peak_mb:.0f} MiB; "
+                f"logs and results.json in {log_dir}")
     return {"lag": lag, "rows": rows, "log_dir": log_dir}
+
+
+def _remove_run_folder() -> None:
+    """Deletes this Hydra run's folder if it holds only Hydra's own files (a run refused at its config)."""
+    folder = Path(HydraConfig.get().runtime.output_dir)
+    if folder.is_dir() and {p.name for p in folder.iterdir()} <= {".hydra", f"{HydraConfig.get().job.name}.log"}:
+        shutil.rmtree(folder)
 
 
 @hydra.main(config_path="config", config_name="c2l", version_base=None)
 def main(cfg) -> dict:
-    return run(utils.to_dict(cfg))
+    cfg = utils.to_dict(cfg)
+    try:
+        check_config(cfg)
+    except ValueError:
+        _remove_run_folder()
+        raise
+    return run(cfg)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from c2l_rl.envs.backends import BACKENDS
 from c2l_rl.envs.backends.base import SimStateBackend, UnsupportedEnvError, detect_engine
 from c2l_rl.envs.backends.box2d import LunarLanderState
 from c2l_rl.envs.backends.bullet import BulletState
+from c2l_rl.envs.quiet import native_output_silenced
 
 __all__ = [
     "EPISODE_SEED_BOUND",
@@ -364,16 +365,18 @@ def make_gym(
         ...
         ValueError: CartPole-v1 has action space Discrete(2); c2l_rl needs continuous (gymnasium.spaces.Box) actions.
     """
-    ensure_registered(gym_id)
-    env = gymnasium.make(gym_id, **gym_kwargs).unwrapped
+    with native_output_silenced():  # pybullet's "build time" and "argv[0]=" lines, printed from C
+        ensure_registered(gym_id)
+        env = gymnasium.make(gym_id, **gym_kwargs).unwrapped
+        if isinstance(env.action_space, gymnasium.spaces.Box):
+            backend, reason = _build_backend(env, gym_id, dict(backend_options or {}))
+            if backend is not None:
+                return SimStateGymEnv(env, backend, seed=seed)
     if not isinstance(env.action_space, gymnasium.spaces.Box):
         env.close()
         raise ValueError(
             f"{gym_id} has action space {env.action_space}; c2l_rl needs continuous (gymnasium.spaces.Box) actions."
         )
-    backend, reason = _build_backend(env, gym_id, dict(backend_options or {}))
-    if backend is not None:
-        return SimStateGymEnv(env, backend, seed=seed)
     if require_restorable:
         env.close()
         raise ValueError(f"{reason} Build it with make_env('gym:{gym_id}') to use it without restores.")

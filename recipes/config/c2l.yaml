@@ -9,6 +9,7 @@ defaults:
   - _self_
   - env: Linear       # per-env defaults (config/env/<name>.yaml): env, env_kwargs, scale, max_steps, num_envs, networks
   - logger: csv       # csv | tensorboard | wandb | mlflow | none
+  - override hydra/job_logging: recipe   # messages on the console, with times in <run dir>/c2l.log
 
 seed: 0
 num_trajectories: 20

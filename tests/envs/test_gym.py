@@ -1,6 +1,8 @@
 """make_env("gym:<id>"): any continuous gymnasium env, restorable where a backend for its engine exists."""
 from __future__ import annotations
 
+import subprocess
+import sys
 from functools import partial
 
 import pytest
@@ -104,3 +106,14 @@ def test_invalid_ids_and_action_spaces():
         make_gym("Pendulum-v1", require_restorable=True)
     with pytest.raises(ValueError, match="gym:<id>"):
         make_env("Pendulum-v1")
+
+
+def test_building_and_stepping_envs_prints_nothing():
+    """pybullet's C-level "build time" / "argv[0]=" lines (and anything else) stay out of the user's output."""
+    code = ("import c2l_rl\n"
+            "for name in ('HalfCheetahBullet', 'AntBullet', 'LunarLanderContinuous', 'HalfCheetah-v5'):\n"
+            "    c2l_rl.make_env(name, seed=0).rollout(3)\n"
+            "print('done')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout == "done\n" and proc.stderr == "", (proc.stdout[-1000:], proc.stderr[-1000:])

@@ -148,12 +148,23 @@ def test_main_job_runs_from_the_command_line(tmp_path):
     assert record["config"]["methods"] == ["bc", "doubil"] and record["config"]["train"]["steps"] == 40
     assert record["rows"][0]["method"] == "bc" and "== Stage II" in proc.stdout
     assert (run_dir / ".hydra" / "overrides.yaml").exists()
+    report = (run_dir / "c2l.log").read_text()  # the console's report, with times, in Hydra's log file
+    assert "[recipes.c2l][INFO] - == Demonstrations" in report and "== Stage II" in report
+    assert "[recipes.c2l]" not in proc.stdout  # the console shows the messages alone
     # logger=csv (the default): torchrl's CSVLogger wrote the training curves and the evaluation.
     (experiment,) = [p for p in run_dir.iterdir() if p.is_dir() and p.name.startswith("c2l_rl_Linear_seed0")]
     curve = (experiment / "scalars" / "bc" / "loss_bc.csv").read_text().split()
     assert [int(line.split(",")[0]) for line in curve] == [0, 39]  # log_every=100 -> first and last step
     mse = float((experiment / "scalars" / "eval" / "doubil" / "mse_clean.csv").read_text().split(",")[1])
     assert mse == pytest.approx(record["rows"][1]["mse_clean"])
+
+
+def test_a_run_refused_at_its_config_leaves_no_folder(tmp_path):
+    cmd = [sys.executable, str(ROOT / "recipes" / "c2l.py"), "methods=[bc,gail]", "hydra.run.dir=outputs/refused"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode != 0 and "Unknown method 'gail'" in proc.stderr
+    assert not (tmp_path / "outputs" / "refused").exists()
 
 
 def test_loggers_are_torchrl_loggers_and_missing_packages_fail_clearly(tmp_path, monkeypatch):
