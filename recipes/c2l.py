@@ -39,6 +39,12 @@ report = logging.getLogger("recipes.c2l")  # the run's report: console and c2l.l
 TABLE_METRICS = ("mse_clean", "mse_confounded", "trajectory_error_clean", "J", "J_std", "J_normalized")
 
 
+#: Why the Linear table has ``cost_ratio`` instead of ``J_normalized``.
+LINEAR_NOTE = ("Linear: J_normalized is left out. Uniform random actions on the open-loop unstable system cost "
+               "millions per episode, so every policy would score 1.00; cost_ratio = J / J_expert is the "
+               "policy's cost in units of the LQR expert's (1 = the expert).")
+
+
 def instrument_strengths(data, lag: int | None) -> dict[int, dict[str, float]]:
     """The strength of ``s_{t-1}`` (DoubIL's instrument) and of Stage I's ``s_{t-k}``; empty without a lag."""
     if lag is None:
@@ -131,6 +137,9 @@ def run(cfg: dict) -> dict:
         metrics = result.as_dict()
         row = {"method": method, "lag": method_lag(method, given_lag)}
         row.update({key: metrics[key] for key in TABLE_METRICS if key in metrics})
+        if env_name == "Linear":
+            row.pop("J_normalized", None)
+            row["cost_ratio"] = metrics["J"] / metrics["J_expert"]
         row["train_s"] = log.seconds
         if expert_gain is not None:
             row["gain_error"] = linear_gain_error(actor, expert_gain)
@@ -140,6 +149,8 @@ def run(cfg: dict) -> dict:
     report.info(f"\n== Stage II: policies vs the clean expert ({cfg['eval_episodes']} eval episodes, "
           f"seed {cfg['eval_seed']})")
     report.info(utils.format_table(rows))
+    if env_name == "Linear":
+        report.info(LINEAR_NOTE)
     seconds = time.perf_counter() - start
     peak_mb = utils.peak_memory_mb()
     record = {"command": utils.command_line(), "code": code, "lag": lag, "stage1_calibrated": calibrated,

@@ -108,8 +108,10 @@ def test_main_job_on_linear_gives_finite_reproducible_rows(compose_config, tmp_p
     assert [r["method"] for r in first["rows"]] == ["bc", "c2l_star"]
     assert [r["lag"] for r in first["rows"]] == [None, 2]
     for row in first["rows"]:
-        for key in ("mse_clean", "mse_confounded", "J", "gain_error"):
+        for key in ("mse_clean", "mse_confounded", "J", "gain_error", "cost_ratio"):
             assert math.isfinite(row[key]), (row["method"], key, row[key])
+        # J_normalized is meaningless on Linear (random actions cost millions); the cost in expert units replaces it
+        assert "J_normalized" not in row and row["cost_ratio"] > 0.5
     strip = lambda rows: [{k: v for k, v in r.items() if k != "train_s"} for r in rows]  # noqa: E731
     assert strip(first["rows"]) == strip(second["rows"])  # same seed, same numbers
     other_seed = c2l.run(_tiny_main_job(compose_config, "methods=[bc]", "seed=1"))
