@@ -12,6 +12,7 @@ TorchRL-native building blocks:
 * stats (Stage I): :func:`hsic_test`, :func:`find_valid_iv`, :func:`instrument_strength`;
 * objectives (Stage II): :class:`MinimaxIVLoss` (C2L*, ResiduIL), :class:`ResamplingIVLoss` (C2L, DoubIL);
 * optim: :class:`OptimisticAdam`;
+* policies: :func:`save_policy` / :func:`load_policy` (a trained policy with its method, env and lag);
 * experts and evaluation: :func:`load_expert`, :func:`evaluate_policy` (with
   :func:`expert_reference` to share the expert's rollouts between policies);
 * tables: :func:`mean_std`, :func:`paired_difference`.
@@ -94,6 +95,9 @@ _EXPORTS: dict[str, str] = {
     "add_history": "c2l_rl.policies",
     "history_frames": "c2l_rl.policies",
     "make_history_actor": "c2l_rl.policies",
+    "save_policy": "c2l_rl.policies.saving",
+    "load_policy": "c2l_rl.policies.saving",
+    "SavedPolicy": "c2l_rl.policies.saving",
     # optim
     "OptimisticAdam": "c2l_rl.optim.optimistic",
     # experts and evaluation

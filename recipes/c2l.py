@@ -8,7 +8,8 @@ Usage (a Hydra app; config ``recipes/config/c2l.yaml``, per-env defaults ``confi
     python recipes/c2l.py methods=[bc,doubil,residuil,c2l,c2l_star] train.steps=5000 logger=tensorboard
     python recipes/c2l.py --cfg job                         # print the composed config
 
-Logs (``logger=csv`` by default), the result rows (``results.json``), the report (``c2l.log``, the console
+Logs (``logger=csv`` by default), the result rows (``results.json``), each trained policy
+(``policies/<method>.pt``, read back with ``c2l_rl.load_policy``), the report (``c2l.log``, the console
 output with times) and Hydra's record of the config go to ``outputs/c2l/<env>_seed<seed>_<time>/``. A run whose
 config is refused leaves no folder behind.
 """
@@ -23,7 +24,14 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 
-from c2l_rl import evaluate_policy, format_summary, lag_strength, load_expert, summarize_demonstrations
+from c2l_rl import (
+    evaluate_policy,
+    format_summary,
+    lag_strength,
+    load_expert,
+    save_policy,
+    summarize_demonstrations,
+)
 from c2l_rl._io import write_json_atomic
 from c2l_rl.training.methods import lag_source, linear_gain_error, method_lag, resolve_config, train_policy
 from c2l_rl.validation import check_int, check_seed
@@ -131,6 +139,8 @@ def run(cfg: dict) -> dict:
                                   progress=cfg["progress"])
         if method == "bc":
             bc_policy = actor
+        save_policy(actor, log_dir / "policies" / f"{method}.pt", method=method, env_name=env_name,
+                    lag=method_lag(method, given_lag), metadata=utils.json_safe({"config": cfg, "code": code}))
         result = evaluate_policy(actor, env_name, expert=expert, episodes=int(cfg["eval_episodes"]),
                                  seed=int(cfg["eval_seed"]), confounding=confounding, env_kwargs=env_kwargs,
                                  max_steps=int(cfg["eval_max_steps"]))

@@ -23,9 +23,10 @@ from c2l_rl import (
     format_summary,
     load_demonstrations,
     load_expert,
+    save_policy,
     summarize_demonstrations,
 )
-from c2l_rl._io import torch_save_atomic, write_json_atomic
+from c2l_rl._io import write_json_atomic
 from c2l_rl.training.methods import METHODS, lag_source, linear_gain_error, method_lag, train_policy
 
 if __package__:  # python -m recipes.imitate, or imported as recipes.imitate
@@ -87,9 +88,10 @@ def run(cfg: dict) -> dict:
     utils.log_scalars(logger, metrics, prefix="eval/")
     record = {"command": utils.command_line(), "method": method, "lag": used_lag, "metrics": metrics, "config": cfg}
     write_json_atomic(log_dir / "results.json", utils.json_safe(record))
-    if cfg["save_policy"]:
-        torch_save_atomic(actor.state_dict(), Path(cfg["save_policy"]))
-        print(f"saved the policy's state_dict to {cfg['save_policy']}")
+    policy_path = Path(cfg["save_policy"]) if cfg["save_policy"] else log_dir / f"policy_{method}.pt"
+    save_policy(actor, policy_path, method=method, env_name=env_name, lag=used_lag,
+                metadata=utils.json_safe({"config": cfg, "code": utils.code_version()}))
+    print(f"saved the policy to {policy_path} (c2l_rl.load_policy reads it)")
     return {"lag": used_lag, "metrics": metrics, "log_dir": log_dir}
 
 

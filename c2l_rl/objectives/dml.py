@@ -62,6 +62,7 @@ from c2l_rl.objectives._common import (
     valid_mask,
 )
 from c2l_rl.policies.history import HISTORY_KEY, HISTORY_MASK_KEY, HistoryPolicy
+from c2l_rl.policies.networks import ACTIVATIONS
 from c2l_rl.validation import check_int, check_seed
 
 __all__ = ["DML_SCORES", "DMLIVLoss", "DMLNuisances", "FoldedMLP", "FoldedMixtureDensity", "assign_folds",
@@ -70,7 +71,6 @@ __all__ = ["DML_SCORES", "DMLIVLoss", "DMLNuisances", "FoldedMLP", "FoldedMixtur
 #: The policy objectives :class:`DMLIVLoss` implements.
 DML_SCORES = ("dml", "deepiv", "orthogonal")
 
-_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 _LOG_STD_MIN, _LOG_STD_MAX = -5.0, 3.0  # in standardised units; the floor keeps exact (H > k) parts finite
 
 
@@ -119,8 +119,8 @@ class FoldedMLP(nn.Module):
     def __init__(self, folds: int, in_dim: int, out_dim: int, hidden_sizes=(), activation: str = "relu", *,
                  generator: torch.Generator | None = None):
         super().__init__()
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}; got {activation!r}.")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}; got {activation!r}.")
         sizes = [check_int("in_dim", in_dim, minimum=1), *[check_int("hidden size", h, minimum=1)
                                                           for h in hidden_sizes], check_int("out_dim", out_dim, minimum=1)]
         self.folds = check_int("folds", folds, minimum=1)
@@ -130,7 +130,7 @@ class FoldedMLP(nn.Module):
             bound = 1.0 / math.sqrt(fan_in)
             self.weights.append(nn.Parameter((torch.rand(folds, fan_in, fan_out, generator=generator) * 2 - 1) * bound))
             self.biases.append(nn.Parameter((torch.rand(folds, 1, fan_out, generator=generator) * 2 - 1) * bound))
-        self.activation = _ACTIVATIONS[activation]()
+        self.activation = ACTIVATIONS[activation]()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.weights) - 1

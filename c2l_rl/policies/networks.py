@@ -12,19 +12,20 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
-__all__ = ["make_actor", "make_network"]
+__all__ = ["ACTIVATIONS", "make_actor", "make_network"]
 
-_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+#: The activations of the MLPs, by config name.
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
 
 def make_network(in_dim: int, out_dim: int, hidden_sizes: list[int], activation: str = "relu") -> nn.Module:
     """An MLP, or a single affine layer when ``hidden_sizes`` is empty (the linear policy class)."""
     if not hidden_sizes:
         return nn.Linear(in_dim, out_dim)
-    if activation not in _ACTIVATIONS:
-        raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}.")
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}.")
     return MLP(in_features=in_dim, out_features=out_dim, num_cells=list(hidden_sizes),
-               activation_class=_ACTIVATIONS[activation])
+               activation_class=ACTIVATIONS[activation])
 
 
 def make_actor(obs_dim: int, action_dim: int, cfg: dict) -> TensorDictModule:

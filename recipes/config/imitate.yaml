@@ -9,7 +9,7 @@ defaults:
 method: c2l_star      # bc | doubil | residuil | c2l | c2l_star | dml_il | dml_il_true
 data: null            # a dataset directory saved by recipes/collect_demos.py; null = collect one
 lag: null             # instrument lag for c2l / c2l_star / dml_il; null = run Stage I (dml_il_true: d - 1)
-save_policy: null     # where to save the trained actor's state_dict
+save_policy: null     # where to save the trained policy (c2l_rl.load_policy); null: <run dir>/policy_<method>.pt
 
 hydra:
   run:

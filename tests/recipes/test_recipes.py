@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from c2l_rl import load_demonstration_metadata, load_demonstrations, save_demonstrations
+from c2l_rl import load_demonstration_metadata, load_demonstrations, load_policy, save_demonstrations
 from recipes import c2l, collect_demos, evaluate_expert, find_iv, imitate, train_expert, utils
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -116,6 +116,8 @@ def test_main_job_on_linear_gives_finite_reproducible_rows(compose_config, tmp_p
     assert strip(first["rows"]) == strip(second["rows"])  # same seed, same numbers
     other_seed = c2l.run(_tiny_main_job(compose_config, "methods=[bc]", "seed=1"))
     assert other_seed["rows"][0]["gain_error"] != first["rows"][0]["gain_error"]
+    saved = load_policy(first["log_dir"] / "policies" / "c2l_star.pt")  # every trained policy is saved
+    assert (saved.method, saved.lag, saved.env_name) == ("c2l_star", 2, "Linear")
     record = json.loads((first["log_dir"] / "results.json").read_text())
     assert record["rows"][1]["gain_error"] == first["rows"][1]["gain_error"] and record["config"]["seed"] == 0
     assert set(record["iv_strength"]) == {"1", "2"}  # DoubIL's lag and Stage I's
@@ -199,7 +201,9 @@ def test_collect_demos_then_imitate_on_the_saved_dataset(compose_config, tmp_pat
     result = imitate.run(cfg)
     assert result["lag"] == 1 and math.isfinite(result["metrics"]["mse_clean"])
     assert (cfg["distribution"], cfg["scale"]) == ("laplace", 0.3)  # the evaluation uses the data's confounder
-    assert set(torch.load(tmp_path / "pi.pt")) == {"module.weight", "module.bias"}
+    saved = load_policy(tmp_path / "pi.pt")
+    assert (saved.method, saved.lag, saved.env_name) == ("residuil", 1, "Linear")
+    assert saved.metadata["config"]["train"]["steps"] == 30
     with pytest.raises(ValueError, match="(?i)exists; pass overwrite=true"):
         collect_demos.run(compose_config("collect_demos", f"out={out}"))
     # a folder that is not a dataset is refused before any collection, even with overwrite=true
