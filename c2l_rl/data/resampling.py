@@ -41,6 +41,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from tqdm import tqdm
 
 from c2l_rl.envs.batched import make_batched_env
 from c2l_rl.envs.registry import env_info, make_env
@@ -180,6 +181,7 @@ def resample_from_iv(
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
     out_key: NestedKey = "resampled_observation",
+    progress: bool = False,
 ) -> TensorDictBase:
     """Writes ``S = num_samples`` independent ``k``-step rollouts from ``s_{t-k}`` per usable step.
 
@@ -231,6 +233,7 @@ def resample_from_iv(
         observation_key: the env's observation entry. Defaults to ``"observation"``.
         action_key: the demonstrated (commanded) action. Defaults to ``"action"``.
         out_key: where to write the ``[N, T, S, ds]`` result. Defaults to ``"resampled_observation"``.
+        progress: show a tqdm bar of the rollouts done (C2L's resampling can take minutes).
 
     Returns:
         ``data``, with ``out_key`` written in place.
@@ -323,7 +326,7 @@ def resample_from_iv(
             if not isinstance(env, EnvBase):
                 raise ValueError(f"The env factory must return a TorchRL env, got {type(env).__name__}.")
         try:
-            states = _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key)
+            states = _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key, progress)
         finally:
             if own_env:
                 env.close()
@@ -521,7 +524,8 @@ class _ResidualBlocks:
         return flat[self.start_positions, flat.shape[-1] - entries:]
 
 
-def _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key) -> torch.Tensor:
+def _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key,
+              progress: bool = False) -> torch.Tensor:
     if not getattr(env, "_supports_set_state", False) or "sim_state" not in env.state_spec.keys(True, True):
         raise ValueError(
             f"{type(env).__name__} cannot be restored to a recorded 'sim_state' (it must support "
@@ -534,7 +538,9 @@ def _rollouts(env, policy, starts, residuals, lag, deterministic, observation_ke
     action_spec = env.action_spec
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     results = []
-    with torch.no_grad(), set_exploration_type(mode):
+    bar = tqdm(total=starts.shape[0], desc="resampling", unit="rollout", disable=not progress, leave=False,
+               mininterval=1.0)
+    with torch.no_grad(), set_exploration_type(mode), bar:
         for lo in range(0, starts.shape[0], chunk):
             block = starts[lo : lo + chunk]
             n_real = block.shape[0]
@@ -564,4 +570,5 @@ def _rollouts(env, policy, starts, residuals, lag, deterministic, observation_ke
             if env.batch_dims == 0:
                 final = final.unsqueeze(0)
             results.append(final[:n_real].cpu())
+            bar.update(n_real)
     return torch.cat(results)

@@ -346,7 +346,7 @@ class _Ensemble:
             annotated[i] = resample_from_iv(
                 factory, frozen_copy(bcs[i]), data, num_samples=rs["num_samples"], seed=self.seeds[i],
                 batch_size=rs["batch_size"], memory_budget_mb=rs["memory_budget_mb"],
-                action_model=rs["action_model"], conditional=rs["conditional"])
+                action_model=rs["action_model"], conditional=rs["conditional"], progress=self.progress)
 
         templates = self._networks(lambda i: make_actor(self.obs_dim, self.action_dim, self.cfg["actor"]),
                                    before=resample)

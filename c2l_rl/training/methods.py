@@ -399,6 +399,7 @@ def _train_resampling(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
         RolloutEnvFactory(ctx.env_name, ctx.env_kwargs), frozen_copy(bc), annotated,
         num_samples=rs["num_samples"], seed=ctx.seed, batch_size=rs["batch_size"],
         memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"],
+        progress=ctx.progress,
     )
     actor = make_actor(ctx.obs_dim, ctx.action_dim, ctx.cfg["actor"])
     loss = ResamplingIVLoss(actor, estimator=resampling_estimator(rs["estimator"], ctx.cfg["actor"]["hidden_sizes"]))

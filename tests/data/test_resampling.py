@@ -212,6 +212,17 @@ def test_same_seed_reproduces_and_batching_does_not_change_the_result():
     assert torch.equal(blocks[0], blocks[1])
 
 
+def test_progress_bar_counts_the_rollouts_and_changes_nothing(capsys):
+    data, expert, _ = _clean_expert_data(lag=2)
+    kwargs = dict(num_samples=3, seed=7, action_model="policy")
+    quiet = resample_from_iv(make_env("Linear", batch_size=[7]), expert, data.clone(), **kwargs)
+    assert capsys.readouterr().err == ""
+    shown = resample_from_iv(make_env("Linear", batch_size=[7]), expert, data.clone(), progress=True, **kwargs)
+    err = capsys.readouterr().err  # 12 - 2 usable steps x 3 trajectories x 3 draws = 90 rollouts
+    assert "resampling" in err and "/90" in err
+    assert torch.equal(shown["resampled_observation"], quiet["resampled_observation"])
+
+
 def test_uses_iv_mask_and_respects_padding_and_trajectory_ids():
     data, expert, _ = _clean_expert_data()
     data[("collector", "mask")] = torch.ones(3, 12, dtype=torch.bool)
