@@ -77,10 +77,12 @@ Offline (a replay buffer, or calling the transform on a tensordict) the
 transform is the identity: the confounding is part of the recorded data and is
 never re-drawn, so sampled batches keep every recorded key unchanged.
 
-Seeding: ``TransformedEnv.set_seed`` seeds the wrapped env only; the
-confounders have their own generator, set by ``seed`` or :meth:`set_seed`
-(``seed=None`` draws one from torch's global generator, so
-``torch.manual_seed`` makes it reproducible).
+Seeding: ``TransformedEnv.set_seed`` seeds the wrapped env only (torchrl hands
+transforms no seed). With an integer ``seed`` (or :meth:`set_seed`) the confounders
+have their own stream. With ``seed=None`` every full reset draws the stream's seed
+from torch's global generator, as torchrl's random transforms do, so torchrl's
+idiom ``torch.manual_seed(s); env.set_seed(s)`` reproduces the confounders of the
+episodes that follow, on the same env or a fresh one.
 """
 from __future__ import annotations
 
@@ -190,7 +192,8 @@ class ConfoundingNoise(Transform):
             before multiplying by the scales.
         shared: one confounder shared by all action dimensions (default), or one
             per dimension.
-        seed: seed of the confounder generator (a non-negative int, or ``None``).
+        seed: seed of the confounder generator (a non-negative int; ``None`` follows torch's global
+            generator, drawing the stream's seed at every full reset: see the module's Seeding note).
         action_key: the env's action key.
 
     Raises:
@@ -295,8 +298,16 @@ class ConfoundingNoise(Transform):
         }
 
     def set_seed(self, seed: int | None) -> None:
-        """Reseeds the confounder generator (``None``: a seed drawn from torch's global generator)."""
+        """Reseeds the confounder generator.
+
+        ``None``: the generator follows torch's global generator (a seed drawn from it now and at every
+        full reset), so ``torch.manual_seed`` reproduces the confounders.
+        """
         seed = check_seed(seed)
+        self.__dict__["_follows_torch"] = seed is None
+        self._seed_stream(seed)
+
+    def _seed_stream(self, seed: int | None) -> None:
         if seed is None:
             seed = int(torch.randint(0, 2**62, ()).item())
         self.seed = seed
@@ -576,6 +587,8 @@ class ConfoundingNoise(Transform):
             if bool(mask.all()):
                 mask = None
         if mask is None:
+            if self.__dict__["_follows_torch"]:
+                self._seed_stream(None)
             history = self._draw_confounders((*batch, *shape)).to(tensordict_reset.device)
         else:
             # Partial reset: only the reset rows get a fresh history. The rows that go on

@@ -519,3 +519,24 @@ def test_zero_scale_records_clean_demonstrations():
     assert (td["confounding_noise"] == 0).all()
     assert torch.equal(td["action"], td["expert_action"])
     assert transform.config["scale"] == 0.0
+
+
+def test_torchrls_seeding_idiom_reproduces_the_confounders_of_a_seedless_transform():
+    """``torch.manual_seed(s); env.set_seed(s)`` (torchrl's idiom) fixes the confounders too, with seed=None."""
+
+    def fresh():
+        return TransformedEnv(make_env("Linear"), ConfoundingNoise(3, scale=0.5))
+
+    def run(env, s):
+        torch.manual_seed(s)
+        env.set_seed(s)
+        return env.rollout(20)["confounder"]
+
+    env = fresh()
+    first, again = run(env, 3), run(env, 3)
+    torch.testing.assert_close(again, first, rtol=0, atol=0)  # the same env, twice
+    torch.testing.assert_close(run(fresh(), 3), first, rtol=0, atol=0)  # a fresh env
+    assert not torch.equal(run(env, 4), first)  # another seed, other confounders
+    # an explicit seed is its own stream: torch's seed does not restart it
+    seeded = TransformedEnv(make_env("Linear"), ConfoundingNoise(3, scale=0.5, seed=0))
+    assert not torch.equal(run(seeded, 3), run(seeded, 3))
