@@ -239,3 +239,33 @@ def test_every_method_has_its_sections_and_other_sections_stay_out_of_its_hash()
     assert sweep_cells.settings_of(base, keys) == sweep_cells.settings_of(changed, keys)
     with pytest.raises(ValueError, match="method must be one of"):
         sweep_policy.ignored_keys("gail")
+
+
+#: Row entries that differ between two runs of the same cell (when and how long).
+VOLATILE = ("created", "wall_s", "collect_s", "stage1_s")
+
+
+@pytest.mark.slow
+def test_a_sweep_through_the_ray_launcher_writes_the_rows_of_the_in_process_one(tmp_path, compose_config):
+    """A local Ray instance (127.0.0.1) runs a two-cell T1 sweep; its rows equal the in-process launcher's."""
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher")
+    cells = ["env=Linear", "study=trajectories", "max_trajectories=20", "max_steps_cap=120", "max_lag=4",
+             "allow_dirty=true"]
+    cmd = [sys.executable, "-m", "recipes.sweep_iv", "-m", *cells, "num_trajectories=10,20",
+           f"results_root={tmp_path / 'ray'}", f"data_root={tmp_path / 'ray_data'}",
+           "hydra.sweeper.params.rep=0", f"hydra.sweep.dir={tmp_path / 'multirun'}",
+           "hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.init.include_dashboard=false"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"})
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-4000:]
+    assert "Ray Launcher is launching 2 jobs" in out
+    by_ray = rows_in(tmp_path / "ray" / "iv" / "quick" / "Linear")
+    assert sorted(by_ray) == ["d3_normal_N10_rep0", "d3_normal_N20_rep0"]
+    for n in (10, 20):
+        local = sweep_iv.main(compose_config("sweep_iv", *cells, f"num_trajectories={n}",
+                                             f"results_root={tmp_path / 'local'}",
+                                             f"data_root={tmp_path / 'local_data'}", plain=False))
+        ray_row = by_ray[f"d3_normal_N{n}_rep0"]
+        assert {k: v for k, v in ray_row.items() if k not in VOLATILE} == \
+               {k: v for k, v in local.items() if k not in VOLATILE}
