@@ -14,7 +14,7 @@ import pytest
 import torch
 
 _OPTIONAL = {
-    "minari": ["c2l_rl/data/minari.py"],
+    "minari": ["c2l_rl/data/minari"],
     "mujoco": ["c2l_rl/envs/backends/mujoco.py"],
 }
 
