@@ -86,7 +86,7 @@ _EXPORTS: dict[str, str] = {
     "MinimaxIVLoss": "c2l_rl.objectives.minimax",
     "ResamplingIVLoss": "c2l_rl.objectives.resampling",
     "DMLIVLoss": "c2l_rl.objectives.dml",
-    "DMLNuisances": "c2l_rl.objectives.dml",
+    "DMLNuisances": "c2l_rl.objectives.nuisances",
     "fit_dml_nuisances": "c2l_rl.training.dml",
     "train_dml_il": "c2l_rl.training.dml",
     "train_policies": "c2l_rl.training.ensemble",

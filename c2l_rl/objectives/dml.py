@@ -1,47 +1,11 @@
-r"""``DMLIVLoss``: DML-IL's cross-fitted DML-IV policy objective, and its first-stage nuisances.
+r"""``DMLIVLoss``: DML-IL's cross-fitted DML-IV policy objective (scores ``dml``, ``deepiv``, ``orthogonal``).
 
-DML-IL (Shao, Kleine Buening, Kwiatkowska, ICLR 2026) fits a history policy ``pi(h_t)`` to the IV
-moment restriction ``E[a_t - pi(h_t) | z_t] = 0`` with the instrument ``z_t = s_{t-k}``, by DML-IV
-(Shao et al., ICML 2024): two first-stage *nuisances* of the instrument,
-
-* a mixture-density model ``F(h_t | z)`` (``K_mix`` Gaussian components with diagonal covariance), and
-* an outcome model ``g(z) = E[a_t | z]``,
-
-are fitted with ``K``-fold cross-fitting: the trajectories are split into ``K`` folds, the nuisances of
-fold ``j`` are fitted on the other folds and frozen, and the policy loss of a step of fold ``j`` uses fold
-``j``'s nuisances only. With ``M`` histories ``h~^1..M ~ F_j(. | z_i)`` and ``pi_bar_i`` the mean of
-``pi(h~^m)``, the per-step losses are:
-
-* ``score="dml"`` (DML-IV's objective): ``|g_j(z_i) - pi_bar_i|^2``;
-* ``score="deepiv"`` (the cross-fitted DeepIV loss, what DML-IL's released code trains):
-  ``|a_i - pi_bar_i|^2``;
-* ``score="orthogonal"`` (derived here, not in the papers): the one-step (influence-function) correction
-  of the DML score, ``2 m_i . (a_i - pi(h_i)) - |m_i|^2`` with ``m_i = g_j(z_i) - pi_bar_i`` and
-  ``h_i`` the recorded history. Its population value is still ``E|E[a - pi(h) | z]|^2``, but its
-  gradient in ``pi`` at the solution is insensitive to first-order errors of *both* nuisances (Neyman
-  orthogonal); the ``dml`` score's gradient moves by ``2 E[(dF pi - dg) . F v]`` under nuisance errors
-  ``(dF, dg)``. It is the minimax game of :class:`~c2l_rl.MinimaxIVLoss` with the adversary replaced by
-  its fitted best response ``m``.
-
-``unbiased=True`` replaces each ``|y - pi_bar|^2`` by its U-statistic over distinct sample pairs,
-``|y - pi_bar|^2 - Var_m[pi(h~^m)] / M`` (needs ``M >= 2``). The plain square (``unbiased=False``, the
-papers' estimator) is biased upward by ``Var_F[pi(h) | z] / M``, a penalty that shrinks the policy like
-errors-in-variables (``benchmarks/bench_linear_systems.py --methods dml_il dml_il_m1`` measures the two on
-random ``Linear`` systems; the numbers are in RESULTS.md).
-
-Folds are assigned per trajectory (:func:`assign_folds`), never per step: neighbouring steps share
-confounders, and a fold's nuisances must not have seen them.
-
-Examples:
-    >>> import torch
-    >>> from c2l_rl.objectives.dml import FoldedMLP
-    >>> net = FoldedMLP(3, 2, 1, [8], generator=torch.Generator().manual_seed(0))
-    >>> net(torch.randn(3, 5, 2)).shape  # one network per fold, applied to its own batch
-    torch.Size([3, 5, 1])
+DML-IL (Shao, Kleine Buening, Kwiatkowska, ICLR 2026) fits a history policy ``pi(h_t)`` to the IV moment
+restriction ``E[a_t - pi(h_t) | z_t] = 0`` with the instrument ``z_t = s_{t-k}``, on the frozen first-stage
+nuisances of :mod:`c2l_rl.objectives.nuisances`; the scores are described in :class:`DMLIVLoss`.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -61,261 +25,50 @@ from c2l_rl.objectives._common import (
     reduce_elements,
     valid_mask,
 )
+from c2l_rl.objectives.nuisances import DMLNuisances
 from c2l_rl.policies.history import HISTORY_KEY, HISTORY_MASK_KEY, HistoryPolicy
-from c2l_rl.policies.networks import ACTIVATIONS
 from c2l_rl.validation import check_int, check_seed
 
-__all__ = ["DML_SCORES", "DMLIVLoss", "DMLNuisances", "FoldedMLP", "FoldedMixtureDensity", "assign_folds",
-           "sample_mixture"]
+__all__ = ["DML_SCORES", "DMLIVLoss"]
 
 #: The policy objectives :class:`DMLIVLoss` implements.
 DML_SCORES = ("dml", "deepiv", "orthogonal")
 
-_LOG_STD_MIN, _LOG_STD_MAX = -5.0, 3.0  # in standardised units; the floor keeps exact (H > k) parts finite
-
-
-def assign_folds(num_trajectories: int, folds: int, *, seed: int) -> torch.Tensor:
-    """A balanced random fold ``0..folds-1`` per trajectory (``[N]`` int64), a pure function of ``seed``.
-
-    Fold sizes differ by at most one trajectory.
-
-    Raises:
-        ValueError: for ``folds < 2`` or fewer trajectories than folds.
-
-    Examples:
-        >>> assign_folds(7, 3, seed=0).bincount().tolist()
-        [3, 2, 2]
-    """
-    folds = check_int("folds", folds, minimum=2)
-    num_trajectories = check_int("num_trajectories", num_trajectories, minimum=1)
-    seed = check_seed(seed, allow_none=False)
-    if num_trajectories < folds:
-        raise ValueError(
-            f"Cross-fitting with {folds} folds needs at least {folds} trajectories (each fold holds whole "
-            f"trajectories); got {num_trajectories}. Collect more trajectories or use fewer folds."
-        )
-    order = torch.randperm(num_trajectories, generator=torch.Generator().manual_seed(seed))
-    fold = torch.empty(num_trajectories, dtype=torch.int64)
-    fold[order] = torch.arange(num_trajectories) % folds
-    return fold
-
-
-class FoldedMLP(nn.Module):
-    """``F`` independent MLPs evaluated together: ``[F, B, in] -> [F, B, out]`` by batched matmuls.
-
-    Each fold's weights only ever touch its own slice of the input, so training the sum of the folds'
-    losses with an elementwise optimiser (Adam/AdamW) trains each fold exactly as if it were alone.
-
-    Args:
-        folds: ``F >= 1``.
-        in_dim, out_dim: input and output sizes.
-        hidden_sizes: widths of the hidden layers (``[]`` = affine).
-        activation: ``"relu"``, ``"tanh"`` or ``"elu"``.
-
-    Keyword Args:
-        generator: seeds the initialisation (``nn.Linear``'s uniform scheme, per fold).
-    """
-
-    def __init__(self, folds: int, in_dim: int, out_dim: int, hidden_sizes=(), activation: str = "relu", *,
-                 generator: torch.Generator | None = None):
-        super().__init__()
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}; got {activation!r}.")
-        sizes = [check_int("in_dim", in_dim, minimum=1), *[check_int("hidden size", h, minimum=1)
-                                                          for h in hidden_sizes], check_int("out_dim", out_dim, minimum=1)]
-        self.folds = check_int("folds", folds, minimum=1)
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            bound = 1.0 / math.sqrt(fan_in)
-            self.weights.append(nn.Parameter((torch.rand(folds, fan_in, fan_out, generator=generator) * 2 - 1) * bound))
-            self.biases.append(nn.Parameter((torch.rand(folds, 1, fan_out, generator=generator) * 2 - 1) * bound))
-        self.activation = ACTIVATIONS[activation]()
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w)
-            if i < last:
-                x = self.activation(x)
-        return x
-
-
-class FoldedMixtureDensity(nn.Module):
-    """``F`` mixture-density networks ``p(y | x) = sum_c w_c(x) N(y; mu_c(x), diag sigma_c(x)^2)``.
-
-    Args:
-        folds, in_dim, out_dim: ``F``, the size of ``x`` and of ``y``.
-        components: ``K_mix >= 1`` Gaussian components.
-        hidden_sizes, activation: the trunk (see :class:`FoldedMLP`).
-
-    Keyword Args:
-        generator: seeds the initialisation.
-    """
-
-    def __init__(self, folds: int, in_dim: int, out_dim: int, components: int, hidden_sizes=(),
-                 activation: str = "relu", *, generator: torch.Generator | None = None):
-        super().__init__()
-        self.components = check_int("mixture_components", components, minimum=1)
-        self.out_dim = check_int("out_dim", out_dim, minimum=1)
-        self.net = FoldedMLP(folds, in_dim, components * (1 + 2 * out_dim), hidden_sizes, activation,
-                             generator=generator)
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(logits [..., K], mean [..., K, D], log_std [..., K, D])`` for ``x`` of shape ``[F, B, in]``."""
-        out = self.net(x)
-        k, d = self.components, self.out_dim
-        logits = out[..., :k]
-        mean = out[..., k: k + k * d].unflatten(-1, (k, d))
-        log_std = out[..., k + k * d:].unflatten(-1, (k, d)).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
-        return logits, mean, log_std
-
-    def log_prob(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """``log p(y | x)``, ``[F, B]``, for ``x`` ``[F, B, in]`` and ``y`` ``[F, B, D]``."""
-        logits, mean, log_std = self(x)
-        z = (y.unsqueeze(-2) - mean) * torch.exp(-log_std)
-        comp = -0.5 * z.pow(2).sum(-1) - log_std.sum(-1) - 0.5 * self.out_dim * math.log(2 * math.pi)
-        return torch.logsumexp(torch.log_softmax(logits, -1) + comp, -1)
-
-
-def sample_mixture(logits: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, num_samples: int, *,
-                   generator: torch.Generator | None = None) -> torch.Tensor:
-    """``num_samples`` draws per row of a diagonal Gaussian mixture: ONE component, then a draw from it.
-
-    Args:
-        logits: ``[B, K]`` component logits.
-        mean, std: ``[B, K, D]``.
-
-    Returns:
-        ``[B, num_samples, D]``. (A weighted sum of every component's draw, as DML-IL's released sampler
-        returns, is not a draw of the mixture: for two separated modes it lands between them.)
-    """
-    probs = torch.softmax(logits, -1)
-    comp = torch.multinomial(probs, num_samples, replacement=True, generator=generator)  # [B, M]
-    index = comp.unsqueeze(-1).expand(-1, -1, mean.shape[-1])
-    eps = torch.randn(index.shape, generator=generator, dtype=mean.dtype, device=mean.device)
-    return torch.gather(mean, 1, index) + torch.gather(std, 1, index) * eps
-
-
-class DMLNuisances(nn.Module):
-    """The frozen, cross-fitted first stage of DML-IV: ``F(h | z)`` and ``E[a | z]`` for each of ``F`` folds.
-
-    Built by :func:`c2l_rl.training.dml.fit_dml_nuisances` (or :func:`~c2l_rl.training.dml.fit_fold_nuisances`).
-    Inputs are standardised with each fold's own training statistics, so fold ``j`` depends on nothing
-    from its own trajectories.
-
-    Args:
-        density: a :class:`FoldedMixtureDensity` of the standardised history given the standardised instrument.
-        outcome: a :class:`FoldedMLP` of the standardised action given the standardised instrument.
-
-    Keyword Args:
-        lag: the instrument lag ``k`` the nuisances were fitted for.
-        history: ``H``, the number of observations in a history window.
-        stats: per-fold ``(mean, std)`` of ``z``, ``h`` and ``a``: a dict with keys ``z_mean``, ``z_std``,
-            ``h_mean``, ``h_std``, ``a_mean``, ``a_std``, each ``[F, dim]``.
-        diagnostics: optional dict of floats (out-of-fold fit quality), kept as :attr:`diagnostics`.
-    """
-
-    def __init__(self, density: FoldedMixtureDensity, outcome: FoldedMLP, *, lag: int, history: int,
-                 stats: dict[str, torch.Tensor], diagnostics: dict[str, float] | None = None):
-        super().__init__()
-        self.density = density
-        self.outcome_model = outcome
-        self.lag = check_int("lag", lag, minimum=1)
-        self.history = check_int("history", history, minimum=1)
-        for name in ("z_mean", "z_std", "h_mean", "h_std", "a_mean", "a_std"):
-            self.register_buffer(name, stats[name].to(torch.float32).clone())
-        self.diagnostics = dict(diagnostics or {})
-        for p in self.parameters():
-            p.requires_grad_(False)
-        self.eval()
-
-    @property
-    def folds(self) -> int:
-        return int(self.z_mean.shape[0])
-
-    @property
-    def obs_dim(self) -> int:
-        return int(self.z_mean.shape[1])
-
-    @property
-    def history_dim(self) -> int:
-        return int(self.h_mean.shape[1])
-
-    @property
-    def action_dim(self) -> int:
-        return int(self.a_mean.shape[1])
-
-    def _check(self, z: torch.Tensor, fold: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if z.ndim != 2 or z.shape[1] != self.obs_dim:
-            raise ValueError(f"z must be [B, {self.obs_dim}] instruments; got shape {tuple(z.shape)}.")
-        fold = torch.as_tensor(fold)
-        if fold.dtype.is_floating_point or fold.dtype == torch.bool or fold.shape != z.shape[:1]:
-            raise ValueError(f"fold must be an integer tensor of shape [{z.shape[0]}]; got {fold.dtype} {tuple(fold.shape)}.")
-        fold = fold.long()
-        if fold.numel() and (int(fold.min()) < 0 or int(fold.max()) >= self.folds):
-            raise ValueError(f"fold ids must lie in 0..{self.folds - 1}; got {int(fold.min())}..{int(fold.max())}.")
-        return z.to(self.z_mean.dtype), fold
-
-    def _grouped(self, z: torch.Tensor, fold: torch.Tensor):
-        """Rows arranged as ``[F, C, ds]`` (each fold's rows, padded), with the map back to ``[B]``."""
-        counts = torch.bincount(fold, minlength=self.folds)
-        order = torch.argsort(fold, stable=True)
-        sorted_fold = fold[order]
-        pos = torch.arange(fold.numel()) - (torch.cumsum(counts, 0) - counts)[sorted_fold]
-        width = max(int(counts.max()) if fold.numel() else 0, 1)
-        x = torch.zeros(self.folds, width, self.obs_dim, dtype=z.dtype)
-        x[sorted_fold, pos] = (z[order] - self.z_mean[sorted_fold]) / self.z_std[sorted_fold]
-        return x, order, sorted_fold, pos
-
-    @torch.no_grad()
-    def outcome(self, z: torch.Tensor, fold: torch.Tensor) -> torch.Tensor:
-        """``g_fold(z) = E^[a | z]`` from each row's own fold, ``[B, da]``."""
-        z, fold = self._check(z, fold)
-        x, order, f, pos = self._grouped(z, fold)
-        out = torch.empty(z.shape[0], self.action_dim, dtype=z.dtype)
-        out[order] = self.outcome_model(x)[f, pos] * self.a_std[f] + self.a_mean[f]
-        return out
-
-    @torch.no_grad()
-    def mixture(self, z: torch.Tensor, fold: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Each row's fitted ``F_fold(h | z)`` in data units: ``(weights [B, K], mean [B, K, D], std [B, K, D])``."""
-        z, fold = self._check(z, fold)
-        x, order, f, pos = self._grouped(z, fold)
-        logits, mean, log_std = self.density(x)
-        k, d = self.density.components, self.history_dim
-        w = torch.empty(z.shape[0], k, dtype=z.dtype)
-        mu = torch.empty(z.shape[0], k, d, dtype=z.dtype)
-        sd = torch.empty(z.shape[0], k, d, dtype=z.dtype)
-        w[order] = torch.softmax(logits[f, pos], -1)
-        mu[order] = mean[f, pos] * self.h_std[f].unsqueeze(-2) + self.h_mean[f].unsqueeze(-2)
-        sd[order] = torch.exp(log_std[f, pos]) * self.h_std[f].unsqueeze(-2)
-        return w, mu, sd
-
-    @torch.no_grad()
-    def standardized_log_prob(self, z: torch.Tensor, histories: torch.Tensor, fold: torch.Tensor) -> torch.Tensor:
-        """``log F_fold(h | z)`` per row, ``[B]``, of the history standardised with the fold's statistics."""
-        z, fold = self._check(z, fold)
-        if histories.shape != (z.shape[0], self.history_dim):
-            raise ValueError(f"histories must be [{z.shape[0]}, {self.history_dim}]; got {tuple(histories.shape)}.")
-        x, order, f, pos = self._grouped(z, fold)
-        y = torch.zeros(self.folds, x.shape[1], self.history_dim, dtype=x.dtype)
-        y[f, pos] = (histories[order].to(x.dtype) - self.h_mean[f]) / self.h_std[f]
-        out = torch.empty(z.shape[0], dtype=x.dtype)
-        out[order] = self.density.log_prob(x, y)[f, pos]
-        return out
-
-    @torch.no_grad()
-    def sample_histories(self, z: torch.Tensor, fold: torch.Tensor, num_samples: int, *,
-                         generator: torch.Generator | None = None) -> torch.Tensor:
-        """``num_samples`` histories per row from its fold's ``F(h | z)``: ``[B, M, D]`` in data units."""
-        num_samples = check_int("num_samples", num_samples, minimum=1)
-        w, mu, sd = self.mixture(z, fold)
-        return sample_mixture(torch.log(w.clamp_min(1e-30)), mu, sd, num_samples, generator=generator)
-
 
 class DMLIVLoss(LossModule):
-    r"""DML-IL's policy loss on cross-fitted nuisances (see the module docstring for the scores).
+    r"""DML-IL's policy loss on cross-fitted nuisances.
+
+    DML-IL (Shao, Kleine Buening, Kwiatkowska, ICLR 2026) fits a history policy ``pi(h_t)`` to the IV
+    moment restriction ``E[a_t - pi(h_t) | z_t] = 0`` with the instrument ``z_t = s_{t-k}``, by DML-IV
+    (Shao et al., ICML 2024): two first-stage *nuisances* of the instrument,
+
+    * a mixture-density model ``F(h_t | z)`` (``K_mix`` Gaussian components with diagonal covariance), and
+    * an outcome model ``g(z) = E[a_t | z]``,
+
+    are fitted with ``K``-fold cross-fitting (:mod:`c2l_rl.objectives.nuisances`): the trajectories are split
+    into ``K`` folds, the nuisances of fold ``j`` are fitted on the other folds and frozen, and the policy loss
+    of a step of fold ``j`` uses fold ``j``'s nuisances only. With ``M`` histories ``h~^1..M ~ F_j(. | z_i)``
+    and ``pi_bar_i`` the mean of ``pi(h~^m)``, the per-step losses are:
+
+    * ``score="dml"`` (DML-IV's objective): ``|g_j(z_i) - pi_bar_i|^2``;
+    * ``score="deepiv"`` (the cross-fitted DeepIV loss, what DML-IL's released code trains):
+      ``|a_i - pi_bar_i|^2``;
+    * ``score="orthogonal"`` (derived here, not in the papers): the one-step (influence-function) correction
+      of the DML score, ``2 m_i . (a_i - pi(h_i)) - |m_i|^2`` with ``m_i = g_j(z_i) - pi_bar_i`` and
+      ``h_i`` the recorded history. Its population value is still ``E|E[a - pi(h) | z]|^2``, but its
+      gradient in ``pi`` at the solution is insensitive to first-order errors of *both* nuisances (Neyman
+      orthogonal); the ``dml`` score's gradient moves by ``2 E[(dF pi - dg) . F v]`` under nuisance errors
+      ``(dF, dg)``. It is the minimax game of :class:`~c2l_rl.MinimaxIVLoss` with the adversary replaced by
+      its fitted best response ``m``.
+
+    ``unbiased=True`` replaces each ``|y - pi_bar|^2`` by its U-statistic over distinct sample pairs,
+    ``|y - pi_bar|^2 - Var_m[pi(h~^m)] / M`` (needs ``M >= 2``). The plain square (``unbiased=False``, the
+    papers' estimator) is biased upward by ``Var_F[pi(h) | z] / M``, a penalty that shrinks the policy like
+    errors-in-variables (``benchmarks/bench_linear_systems.py --methods dml_il dml_il_m1`` measures the two on
+    random ``Linear`` systems; the numbers are in RESULTS.md).
+
+    Folds are assigned per trajectory (:func:`~c2l_rl.objectives.nuisances.assign_folds`), never per step:
+    neighbouring steps share confounders, and a fold's nuisances must not have seen them.
 
     Args:
         actor: the history policy ``pi(h)``: a TensorDict module with one input (the ``[*B, H * ds]``

@@ -3,9 +3,9 @@
 The nuisance fitting lives here, not in the loss: :func:`fit_dml_nuisances` annotates ``[N, T]``
 demonstrations (the instrument ``s_{t-k}`` with :class:`~c2l_rl.IVFinder`, the history window with
 :func:`~c2l_rl.policies.add_history`, one fold per trajectory with
-:func:`~c2l_rl.objectives.dml.assign_folds`) and fits every fold's mixture density ``F(h | z)`` and outcome
+:func:`~c2l_rl.objectives.nuisances.assign_folds`) and fits every fold's mixture density ``F(h | z)`` and outcome
 model ``E[a | z]`` on the other folds' steps, all folds at once (one batched network per nuisance with a
-fold dimension, :class:`~c2l_rl.objectives.dml.FoldedMLP`). :func:`train_dml_il` then trains the policy
+fold dimension, :class:`~c2l_rl.policies.folded.FoldedMLP`). :func:`train_dml_il` then trains the policy
 with :class:`~c2l_rl.objectives.dml.DMLIVLoss` in the shared loop of :func:`c2l_rl.training.loop.train_loss`.
 
 Only steps with ``t >= max(k, H - 1)`` in their episode are used (instrument and whole window inside the
@@ -30,7 +30,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from c2l_rl.objectives.dml import DML_SCORES, DMLIVLoss, DMLNuisances, FoldedMixtureDensity, FoldedMLP, assign_folds
+from c2l_rl.objectives.dml import DML_SCORES, DMLIVLoss
+from c2l_rl.objectives.nuisances import DMLNuisances, assign_folds
+from c2l_rl.policies.folded import FoldedMixtureDensity, FoldedMLP
 from c2l_rl.policies.history import HISTORY_KEY, HISTORY_MASK_KEY, add_history, make_history_actor
 from c2l_rl.training.loop import TrainLog, make_buffer, train_loss, valid_steps
 from c2l_rl.transforms.iv import IVFinder
@@ -140,7 +142,7 @@ def fit_fold_nuisances(
             error the policy inherits); ``"constant"`` keeps it.
 
     Returns:
-        The frozen :class:`~c2l_rl.objectives.dml.DMLNuisances`, with out-of-fold fit quality in its
+        The frozen :class:`~c2l_rl.objectives.nuisances.DMLNuisances`, with out-of-fold fit quality in its
         ``diagnostics``: ``density_nll`` (mean negative log-likelihood per history dimension, standardised
         units) and ``outcome_rel_mse`` (out-of-fold MSE of ``E^[a | z]`` over the variance of ``a``: near 1
         for a weak instrument).
@@ -258,7 +260,7 @@ def fit_dml_nuisances(
             ``activation``, ``steps``, ``batch_size``, ``lr``, ``weight_decay``).
 
     Returns:
-        ``(nuisances, annotated)``: the frozen :class:`~c2l_rl.objectives.dml.DMLNuisances`, and a copy of
+        ``(nuisances, annotated)``: the frozen :class:`~c2l_rl.objectives.nuisances.DMLNuisances`, and a copy of
         ``data`` with ``iv_observation`` / ``iv_mask`` / ``iv_lag`` (:class:`~c2l_rl.IVFinder`),
         ``observation_history`` / ``history_mask`` (:func:`~c2l_rl.policies.add_history`) and ``dml_fold``
         (``[N, T]`` int64, constant along each row).

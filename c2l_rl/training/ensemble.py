@@ -41,7 +41,7 @@ from torchrl.objectives import BCLoss
 from tqdm import tqdm
 
 from c2l_rl.data.resampling import NO_SIM_STATE_MESSAGE, RolloutEnvFactory, resample_from_iv
-from c2l_rl.objectives.dml import FoldedMLP
+from c2l_rl.policies.folded import FoldedMLP
 from c2l_rl.objectives.minimax import MinimaxIVLoss
 from c2l_rl.objectives.resampling import ResamplingIVLoss
 from c2l_rl.optim.optimistic import OptimisticAdam

@@ -5,7 +5,7 @@ regulariser that caps behaviour cloning on clean data caps every method before c
 module measures that cap without labels: it trains one BC policy per candidate weight decay on the
 demonstrations of some trajectories and records the **imitation loss on held-out trajectories**
 (``mean |a_t - pi(s_t)|^2`` over their steps), a curve over training steps. The candidates are trained
-together as one batched model (:class:`~c2l_rl.objectives.dml.FoldedMLP`): they share the initial weights
+together as one batched model (:class:`~c2l_rl.policies.folded.FoldedMLP`): they share the initial weights
 and the batch order, so they differ by their weight decay only and their curves are compared pair by pair.
 
 The weight decay is torch's coupled L2 (``Adam(weight_decay=w)`` adds ``w * p`` to every gradient, biases
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import torch
 from tensordict import TensorDictBase
 
-from c2l_rl.objectives.dml import FoldedMLP
+from c2l_rl.policies.folded import FoldedMLP
 from c2l_rl.training.convergence import split_trajectories
 from c2l_rl.training.loop import valid_steps
 from c2l_rl.validation import check_int, check_positive_float, check_probability, check_seed

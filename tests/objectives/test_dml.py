@@ -10,7 +10,9 @@ from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
 from c2l_rl import collect_demonstrations, load_expert, make_env
-from c2l_rl.objectives.dml import DMLIVLoss, assign_folds, sample_mixture
+from c2l_rl.objectives.dml import DMLIVLoss
+from c2l_rl.objectives.nuisances import assign_folds
+from c2l_rl.policies.folded import sample_mixture
 from c2l_rl.training.dml import fit_dml_nuisances, fit_fold_nuisances, train_dml_il
 from c2l_rl.training.methods import linear_gain_error
 from c2l_rl.training.networks import make_actor
