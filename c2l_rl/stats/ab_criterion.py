@@ -58,6 +58,7 @@ Examples:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import warnings
 
@@ -70,6 +71,7 @@ from c2l_rl.episodes import EpisodeTable, episode_folds, episode_table
 from c2l_rl.stats.block_null import MIN_BLOCKS, BlockWaldResult, block_hsic_test, bonferroni
 from c2l_rl.stats.iv_regression import LinearIVRegression
 from c2l_rl.stats.kernels import KernelFeatureMap
+from c2l_rl.stats.model_selection import RegressionSelection, heldout_reduced_form_losses, select_regression
 from c2l_rl.stats.moment_test import (
     DEFAULT_NUM_DIRECTIONS,
     _principal_basis,
@@ -155,8 +157,7 @@ def _check_regression(regression):
     if isinstance(regression, LinearIVRegression):
         return "linear", copy.deepcopy(regression)
     if isinstance(regression, str) and regression in REGRESSIONS:
-        name = "kernel" if regression == "auto" else regression
-        return name, LinearIVRegression() if name == "linear" else None
+        return regression, LinearIVRegression() if regression == "linear" else None
     raise ValueError(
         f"regression must be one of {REGRESSIONS} or an unfitted LinearIVRegression to copy; got {regression!r}."
     )
@@ -191,7 +192,9 @@ class _Search:
                 s, kind="nystrom", num_features=min(NULL_STATE_FEATURES, table.num_steps), seed=seeds[3]
             )(s).double()
             ones = torch.ones(table.num_steps, 1, dtype=torch.float64)
-            self.state_aug = torch.cat([ones, _standardise(s, s), null_state], 1)
+            s_std = _standardise(s, s)
+            self.num_state = s_std.shape[1]
+            self.state_aug = torch.cat([ones, s_std, null_state], 1)
             self.instrument_aug = torch.cat([ones, self.instrument_all], 1)
             self.num_folds = folds
             # per-fold Grams over every row, once; a lag subtracts the few rows it cannot use
@@ -200,6 +203,25 @@ class _Search:
             self.iv = CrossFittedIV(features=regression, seed=seeds[4]).prepare(table, self.episode_fold)
         else:
             self.series_gram = self.series.T @ self.series
+
+    def choose_regression(self, lag: int) -> RegressionSelection:
+        """``regression="auto"``: linear or kernel ``l`` by the held-out reduced-form loss at ``lag``
+        (:mod:`c2l_rl.stats.model_selection`), on the search's trajectory folds and instrument features."""
+        table, history = self.table, self.history
+        rows = table.lagged_rows(lag, history=history)
+        _, inst_grams = self._lag_grams(lag)
+        W = self.instrument_all[rows - lag]
+        fold = self.row_fold[rows]
+        present = sorted(int(f) for f in torch.unique(fold))
+        grams = [inst_grams[f] for f in present]
+        losses = heldout_reduced_form_losses(W, self.iv.bases_[0][rows], table.action[rows], fold,
+                                             num_linear=self.num_state, instrument_grams=grams)
+        return select_regression(losses, table.episode[rows], lag=lag, num_folds=len(present))
+
+    def use_linear(self, model: LinearIVRegression) -> None:
+        """Switches the search to the linear 2SLS path (after :meth:`choose_regression` chose it)."""
+        self.regression, self.linear = "linear", model
+        self.series_gram = self.series.T @ self.series
 
     @staticmethod
     def _gram(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -391,8 +413,6 @@ def find_valid_iv(
     if test not in TESTS:
         raise ValueError(f"test must be one of {TESTS}; got {test!r}.")
     name, model = _check_regression(regression)
-    if test == "auto":
-        test = "combined" if name == "linear" else ("moment" if instrument == "state_action" else "hsic")
     folds = check_int("folds", folds, minimum=2)
     num_directions = check_int("num_directions", num_directions, minimum=1)
     placebo_lags = check_int("placebo_lags", placebo_lags, minimum=0)
@@ -413,14 +433,36 @@ def find_valid_iv(
     n_max = int(table.lagged_rows(1, history=history).numel())
     alpha = default_alpha(n_max) if alpha is None else alpha
     block_length = default_block_length(n_max, max_lag) if block_length is None else block_length
-    search = _Search(table, instrument=instrument, regression=name, model=model, test=test,
-                     block_length=block_length, folds=folds, num_directions=num_directions, seed=seed)
-    tests = tuple(search.lag_test(k, alpha) for k in range(1, max_lag + 1))
-    lag = next((t.lag for t in tests if not t.reject), None)
-    placebo, placebo_note = _placebo_tests(search, max_lag, placebo_lags, alpha)
+    search = _Search(table, instrument=instrument, regression="kernel" if name == "auto" else name, model=model,
+                     test=test, block_length=block_length, folds=folds, num_directions=num_directions, seed=seed)
+    selection = None
+    if name == "auto":
+        selection = search.choose_regression(max_lag)
+        name = selection.chosen
+        if name == "linear":
+            model = LinearIVRegression()
+            search.use_linear(model)
+    test_arg = test
+    if test == "auto":
+        test = "combined" if name == "linear" else ("moment" if instrument == "state_action" else "hsic")
+    search.test = test
+    tests, lag, placebo, placebo_note = _run(search, max_lag, placebo_lags, alpha)
+    if selection is not None and name == "linear" and (lag is None or _placebo_rejects(placebo, alpha)):
+        # the linear l fails its own checks (every lag rejected, or the placebo lags): a misfit the held-out
+        # criterion could not resolve; the kernel path's test does not depend on l's error
+        why = "every lag 1..%d was rejected" % max_lag if lag is None else "the placebo check rejected"
+        selection = dataclasses.replace(selection, chosen="kernel",
+                                        fallback=f"the linear l failed ({why}): kernel l used instead")
+        name = "kernel"
+        search.regression = "kernel"
+        if test_arg == "auto":
+            test = "moment" if instrument == "state_action" else "hsic"
+        search.test = test
+        tests, lag, placebo, placebo_note = _run(search, max_lag, placebo_lags, alpha)
     details = (("folds", folds if name != "linear" else 0), ("num_directions", num_directions))
     result = IVSearchResult(lag=lag, alpha=alpha, tests=tests, regression=name, instrument=instrument, test=test,
-                            block_length=block_length, details=details, placebo=placebo, placebo_note=placebo_note)
+                            block_length=block_length, details=details, placebo=placebo, placebo_note=placebo_note,
+                            selection=selection)
     if lag is None:
         warnings.warn(_ALL_REJECTED.format(max_lag=max_lag, alpha=alpha, misfit=_MISFIT[name]), stacklevel=2)
     if result.calibrated is False:
@@ -428,6 +470,18 @@ def find_valid_iv(
             lags=", ".join(str(t.lag) for t in placebo), p=result.placebo_p_value, alpha=alpha,
             longest=max_lag + 1, lag=lag, misfit=_MISFIT[name]), stacklevel=2)
     return result
+
+
+def _run(search: _Search, max_lag: int, placebo_lags: int, alpha: float):
+    """Every lag's test, the answer, and the placebo tests."""
+    tests = tuple(search.lag_test(k, alpha) for k in range(1, max_lag + 1))
+    lag = next((t.lag for t in tests if not t.reject), None)
+    placebo, placebo_note = _placebo_tests(search, max_lag, placebo_lags, alpha)
+    return tests, lag, placebo, placebo_note
+
+
+def _placebo_rejects(placebo: tuple[LagTest, ...], alpha: float) -> bool:
+    return bool(placebo) and bonferroni([t.p_value for t in placebo]) <= alpha
 
 
 def _placebo_tests(search: _Search, max_lag: int, count: int, alpha: float) -> tuple[tuple[LagTest, ...], str]:

@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 from c2l_rl.stats.block_null import bonferroni
+from c2l_rl.stats.model_selection import RegressionSelection
 
 __all__ = ["IVSearchResult", "LagTest", "TestOutcome"]
 
@@ -129,6 +130,9 @@ class IVSearchResult:
             ``max_lag + 1`` steps (the premise of searching ``1..max_lag``), so a calibrated test rejects
             them with probability at most ``alpha`` (Bonferroni).
         placebo_note: why fewer placebo lags than asked for were tested (too few pairs or blocks).
+        selection: with ``regression="auto"``, how the class of ``l`` was chosen (the
+            :class:`~c2l_rl.stats.model_selection.RegressionSelection`: held-out loss of each class, the
+            rule); ``None`` when the caller named the regression.
     """
 
     lag: int | None
@@ -141,6 +145,7 @@ class IVSearchResult:
     details: tuple[tuple[str, object], ...] = ()
     placebo: tuple[LagTest, ...] = ()
     placebo_note: str = ""
+    selection: RegressionSelection | None = None
 
     @property
     def placebo_p_value(self) -> float:
@@ -154,6 +159,11 @@ class IVSearchResult:
         if not self.placebo:
             return None
         return bool(self.placebo_p_value > self.alpha)
+
+    @property
+    def regression_losses(self) -> dict[str, float]:
+        """``{class: held-out loss}`` of ``regression="auto"``'s choice (empty when the regression was named)."""
+        return dict(self.selection.losses) if self.selection is not None else {}
 
     @property
     def lags(self) -> list[int]:
@@ -215,6 +225,8 @@ class IVSearchResult:
         for name, note in first_notes.items():
             lines.append(f"{name}: {note}")
         lines.extend(notes)
+        if self.selection is not None:
+            lines.append(self.selection.summary())
         lines.append(self._placebo_line())
         return "\n".join(lines)
 

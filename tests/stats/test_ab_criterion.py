@@ -135,7 +135,7 @@ def test_reproducible_with_a_seed():
 
 def test_result_fields_table_and_defaults():
     data = linear_tcn(10, 400, 3, "laplace", seed=4)
-    result = find_valid_iv(data, max_lag=4, seed=0)
+    result = find_valid_iv(data, max_lag=4, seed=0, regression="kernel")
     assert isinstance(result, IVSearchResult)
     assert result.lags == [1, 2, 3, 4]
     assert result.num_pairs == [10 * (400 - k - 1) for k in range(1, 5)]
@@ -151,8 +151,14 @@ def test_result_fields_table_and_defaults():
     assert "<- instrument s_{t-2}" in table and table.count("reject") == 1
     assert "moment p" in table and "hsic p" in table and "null directions" in table
     assert repr(result).startswith("IVSearchResult(lag=2")
+    assert result.selection is None and result.regression_losses == {}
+    auto = find_valid_iv(data, max_lag=4, seed=0)  # the default chooses l's class: linear here
+    assert auto.regression == "linear" and auto.test == "combined" and auto.lag == 2, auto.table()
+    assert auto.selection.chosen == "linear" and auto.selection.lag == 4
+    assert list(auto.regression_losses)[:2] == ["linear", "kernel(10)"]
+    assert "regression='auto' chose linear" in auto.table()
     assert find_valid_iv(data, max_lag=2, seed=0, alpha=0.2).alpha == 0.2
-    state = find_valid_iv(data, max_lag=2, instrument="state", seed=0)
+    state = find_valid_iv(data, max_lag=2, instrument="state", seed=0, regression="kernel")
     assert state.test == "hsic" and all(t.outcome("hsic").used for t in state.tests)
 
 
