@@ -461,14 +461,22 @@ def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
 
 # --------------------------------------------------------------------------------------------- linear
 def fast_linear_dataset(duration: int, distribution: str, *, num_trajectories: int, max_steps: int, seed: int,
-                        scale: float = 0.5):
-    """Linear-env demonstrations (LQR expert, ``ConfoundingNoise`` law) simulated directly in numpy."""
+                        scale: float = 0.5, system_seed: int = 0):
+    """Linear-env demonstrations (LQR expert, ``ConfoundingNoise`` law) simulated directly in numpy.
+
+    ``system_seed`` draws the system ``(A, B)`` (and so the LQR gain ``K``) as ``make_env("Linear",
+    system_seed=...)`` does; 0 is the shipped system.
+
+    >>> data = fast_linear_dataset(3, "laplace", num_trajectories=2, max_steps=5, seed=0, system_seed=7)
+    >>> tuple(data.shape), tuple(data["observation"].shape)
+    ((2, 5), (2, 5, 3))
+    """
     from tensordict import TensorDict
 
     from c2l_rl.envs.linear import LinearSystemEnv
     from c2l_rl.noise import sample_noise
 
-    env = LinearSystemEnv(state_dim=3, action_dim=2, seed=0)
+    env = LinearSystemEnv(state_dim=3, action_dim=2, seed=0, system_seed=system_seed)
     A, B, K = env.A, env.B, env.expert_gain.double().numpy()
     rng = np.random.default_rng(seed)
     N, T = num_trajectories, max_steps
@@ -535,6 +543,113 @@ def report_linear() -> str:
     return text
 
 
+# ------------------------------------------------------------------------------- random linear systems
+#: Seeds of the ``systems`` mode: system and dataset seed ``SYSTEMS_SEED_BASE + 1000 d + i``. Fresh: the
+#: development of ``regression="auto"`` and of the incremental test used system seeds 500-2400 only.
+SYSTEMS_SEED_BASE = 300_000
+#: Confounder laws of the ``systems`` mode, cycled over the datasets of a cell (the issue's five).
+SYSTEMS_DISTRIBUTIONS = ("uniform", "laplace", "exponential", "student_t", "beta")
+SYSTEMS_STEPS = 250
+
+
+def _systems_jobs(size_datasets: int, datasets: int, durations) -> list[tuple[str, int, int]]:
+    """``(kind, d, i)`` jobs, round-robin over the cells so that partial runs fill every cell a little.
+
+    >>> _systems_jobs(1, 2, [2, 3])
+    [('size', 1, 0), ('accuracy', 2, 0), ('accuracy', 3, 0), ('accuracy', 2, 1), ('accuracy', 3, 1)]
+    """
+    jobs = []
+    for i in range(max(size_datasets, datasets)):
+        if i < size_datasets:
+            jobs.append(("size", 1, i))
+        if i < datasets:
+            jobs += [("accuracy", d, i) for d in durations]
+    return jobs
+
+
+def run_systems(args):
+    """Random Linear systems (a new ``(A, B, K)`` per dataset): size at valid lags and the exact-lag rate.
+
+    Each dataset is ``max(--ns)`` trajectories of 250 steps (the first ``N`` for each ``N``), ``max_lag = 8``,
+    the default level, seed 0; one row per (dataset, N, regression) with every lag's p-value and, for
+    ``auto``, the class chosen and its criterion.
+    """
+    _one_thread()
+    from c2l_rl import find_valid_iv
+
+    path = RESULTS / "stage1_systems.jsonl"
+    done = {(r["kind"], r["d"], r["system_seed"], r["N"], r["regression"]) for r in _rows(path)}
+    ns = sorted(int(n) for n in args.ns)
+    for kind, d, i in _systems_jobs(args.size_datasets, args.datasets, [int(x) for x in args.durations]):
+        seed = SYSTEMS_SEED_BASE + 1000 * d + i
+        dist = SYSTEMS_DISTRIBUTIONS[i % len(SYSTEMS_DISTRIBUTIONS)]
+        todo = [(n, reg) for n in ns for reg in args.regressions if (kind, d, seed, n, reg) not in done]
+        if not todo:
+            continue
+        data = fast_linear_dataset(d, dist, num_trajectories=max(ns), max_steps=SYSTEMS_STEPS, seed=seed,
+                                   system_seed=seed)
+        for n, reg in todo:
+            t0, c0 = time.time(), time.process_time()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                result = find_valid_iv(data[:n].clone(), max_lag=MAX_LAG, seed=0, regression=reg)
+            sel = result.selection
+            _append(path, dict(
+                kind=kind, d=d, distribution=dist, system_seed=seed, N=n, steps=SYSTEMS_STEPS, regression=reg,
+                chosen=result.regression, lag=result.lag, alpha=result.alpha, p=result.p_values,
+                p_placebo=[t.p_value for t in result.placebo], calibrated=result.calibrated,
+                selection=None if sel is None else dict(candidate=sel.candidate, losses=dict(sel.losses),
+                                                        standard_errors=dict(sel.standard_errors),
+                                                        fallback=sel.fallback),
+                seconds=round(time.time() - t0, 2), cpu_seconds=round(time.process_time() - c0, 2)))
+        print(f"{kind:8s} d={d} {dist:11s} system {seed}: done", flush=True)
+    report_systems()
+
+
+def systems_block(rows: list[dict]) -> str:
+    """Markdown: per regression and N, the exact-lag rate by d, size at valid lags, auto's choices, time.
+
+    >>> row = dict(kind="accuracy", d=3, N=20, regression="auto", chosen="linear", lag=2, alpha=0.01, p=[0.0, 0.5],
+    ...            seconds=0.2)
+    >>> systems_block([row]).splitlines()[2]
+    '| auto | 20 | 1 | 1/1 | - | 0/1 (0.000) | linear 1 | 0.2 |'
+    """
+    durations = sorted({r["d"] for r in rows if r["kind"] == "accuracy"})
+    lines = ["| regression | N | datasets | " + " | ".join(f"d = {d}" for d in durations)
+             + " | size: d = 1, lag 1 rejected | size: valid-lag tests rejected | class used | median s |",
+             "|---|---|---|" + "---|" * len(durations) + "---|---|---|---|"]
+    for reg in sorted({r["regression"] for r in rows}, key=lambda x: ("kernel", "linear", "auto").index(x)
+                      if x in ("kernel", "linear", "auto") else 9):
+        for n in sorted({r["N"] for r in rows if r["regression"] == reg}):
+            sel = [r for r in rows if r["regression"] == reg and r["N"] == n]
+            cells = []
+            for d in durations:
+                acc = [r for r in sel if r["kind"] == "accuracy" and r["d"] == d]
+                cells.append(f"{sum(r['lag'] == d - 1 for r in acc)}/{len(acc)}" if acc else "-")
+            size = [r for r in sel if r["kind"] == "size"]
+            first = f"{sum(r['p'][0] <= r['alpha'] for r in size)}/{len(size)}" if size else "-"
+            valid = [p <= r["alpha"] for r in sel for k, p in enumerate(r["p"], start=1) if k >= max(r["d"] - 1, 1)]
+            rate = f"{sum(valid)}/{len(valid)} ({sum(valid) / len(valid):.3f})" if valid else "-"
+            used = {}
+            for r in sel:
+                used[r["chosen"]] = used.get(r["chosen"], 0) + 1
+            classes = ", ".join(f"{c} {k}" for c, k in sorted(used.items()))
+            secs = np.median([r["seconds"] for r in sel])
+            lines.append(f"| {reg} | {n} | {len(sel)} | " + " | ".join(cells) + f" | {first} | {rate} | {classes} | "
+                         f"{secs:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def report_systems() -> str:
+    rows = _rows(RESULTS / "stage1_systems.jsonl")
+    if not rows:
+        return ""
+    text = ("\n**Random Linear systems** (`bench_stage1.py systems`): exact lag d - 1 (datasets answering it / "
+            "datasets), size at the default level, the class of `l` used\n\n" + systems_block(rows))
+    print(text)
+    return text
+
+
 # ----------------------------------------------------------------------------------------------- cost
 def run_cost(args):
     _one_thread()
@@ -557,7 +672,8 @@ def run_cost(args):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("mode", nargs="?", default="gym", choices=("gym", "placebo", "linear", "cost", "report"))
+    parser.add_argument("mode", nargs="?", default="gym",
+                        choices=("gym", "placebo", "linear", "systems", "cost", "report"))
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--size-per-round", type=int, default=3)
     parser.add_argument("--envs", nargs="+", default=list(GYM_ENVS))
@@ -566,6 +682,7 @@ def main(argv=None):
     parser.add_argument("--ns", nargs="+", default=[10, 20, 30, 50])
     parser.add_argument("--datasets", type=int, default=20)
     parser.add_argument("--regressions", nargs="+", default=["auto"])
+    parser.add_argument("--size-datasets", type=int, default=40, help="systems: duration-1 datasets")
     parser.add_argument("--out", help="report: also write the tables to this Markdown file")
     parser.add_argument("--results-md", help="report: rebuild this file's bench_stage1 blocks (RESULTS.md)")
     parser.add_argument("--kinds", nargs="+", default=["size", "accuracy"], choices=("size", "accuracy"),
@@ -580,12 +697,14 @@ def main(argv=None):
     elif args.mode == "linear":
         args.distributions = args.distributions or list(NON_GAUSSIAN)
         run_linear(args)
+    elif args.mode == "systems":
+        run_systems(args)
     elif args.mode == "cost":
         args.regressions = args.regressions if args.regressions != ["auto"] else ["kernel", "mlp"]
         run_cost(args)
     else:
         parts = [report_gym(), "\n(the same rows, each lag's decision at alpha = 0.01)\n", report_gym(alpha=0.01),
-                 report_linear()]
+                 report_linear(), report_systems()]
         rows = _rows(RESULTS / "stage1_gym.jsonl")
         if args.out:
             counts = {}

@@ -69,6 +69,7 @@ from tensordict.utils import NestedKey
 
 from c2l_rl.episodes import EpisodeTable, episode_folds, episode_table
 from c2l_rl.stats.block_null import MIN_BLOCKS, BlockWaldResult, block_hsic_test, bonferroni
+from c2l_rl.stats.incremental_test import incremental_moment_test
 from c2l_rl.stats.iv_regression import LinearIVRegression
 from c2l_rl.stats.kernels import KernelFeatureMap
 from c2l_rl.stats.model_selection import RegressionSelection, heldout_reduced_form_losses, select_regression
@@ -89,6 +90,9 @@ __all__ = [
     "IVSearchResult", "LagTest", "default_alpha", "find_valid_iv",
 ]
 
+#: The linear path's deciding moment test: ``"incremental"`` (every direction of ``z_k``, ``l`` fitted on
+#: ``z_{k+1}``: :mod:`c2l_rl.stats.incremental_test`) or ``"overid"`` (the in-sample 2SLS over-identification test).
+LINEAR_MOMENT = "incremental"
 #: Largest default level of a lag's test (the default is ``min(DEFAULT_ALPHA, 10 / n)``).
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
@@ -241,6 +245,17 @@ class _Search:
             inst.append(self.instrument_grams[f] - self._gram(self.instrument_aug, mine & inst_out))
         return state, inst
 
+    def _incremental(self, k: int) -> BlockWaldResult:
+        """The linear path's moment test of lag ``k``: :func:`~c2l_rl.stats.incremental_test.incremental_moment_test`
+        on the pairs that also have the maintained instrument ``z_{k+1}``."""
+        table, history = self.table, self.history
+        rows = table.lagged_rows(k + 1, history=history)
+        if rows.numel() < 2 * (self.series.shape[1] + 1):
+            return BlockWaldResult(math.nan, 0, math.nan, 0, f"{rows.numel()} pairs have the maintained z_{k + 1}")
+        members = table.blocks(rows, first_step=k + 1 + history, block_length=self.block_length)
+        return incremental_moment_test(table.observation[rows], table.action[rows], self.series[rows - k],
+                                       self.series[rows - k - 1], members)
+
     def lag_test(self, k: int, alpha: float) -> LagTest:
         table, history = self.table, self.history
         rows = table.lagged_rows(k, history=history)
@@ -262,10 +277,18 @@ class _Search:
         if self.regression == "linear":
             fit = self.linear.fit_lagged(table, self.series, k, history=history, series_gram=self.series_gram)
             residual = fit.residual
-            moment = linear_moment_test(fit, self.series.shape[1], members)
-            outcomes.append(TestOutcome("moment", moment.statistic, moment.df, moment.p_value,
-                                        used=self.test in ("moment", "combined"),
-                                        note=moment.note or "2SLS over-identification, raw instrument"))
+            overid = linear_moment_test(fit, self.series.shape[1], members)
+            overid_note = overid.note or "2SLS over-identification, raw instrument"
+            if LINEAR_MOMENT == "incremental":
+                moment = self._incremental(k)
+                note = moment.note or f"every direction of z_{k}, l by 2SLS on z_{k + 1} (maintained)"
+                outcomes.append(TestOutcome("moment", moment.statistic, moment.df, moment.p_value,
+                                            used=self.test in ("moment", "combined"), note=note))
+                outcomes.append(TestOutcome("overid", overid.statistic, overid.df, overid.p_value, used=False,
+                                            note=overid_note))
+            else:
+                outcomes.append(TestOutcome("moment", overid.statistic, overid.df, overid.p_value,
+                                            used=self.test in ("moment", "combined"), note=overid_note))
             basis = _principal_basis(residual.T @ residual / n)  # drop degenerate directions only
             tested = residual if basis.shape[1] == residual.shape[1] else residual @ basis
         else:

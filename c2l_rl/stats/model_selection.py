@@ -22,12 +22,18 @@ held-out fold. (The structural loss ``||a - l(s)||^2`` is no criterion here: it 
 under confounding, and it charges a nonlinear 2SLS for the directions the instrument does not identify,
 which the tests never see.) Folds are whole trajectories.
 
-**The rule** (the one-standard-error rule of cross-validation, Breiman et al. 1984; Hastie, Tibshirani &
+**The rule** (the standard-error rule of cross-validation, Breiman et al. 1984; Hastie, Tibshirani &
 Friedman 2009, 7.10): candidates are ordered from the simplest (``lambda = inf``, then decreasing
 ``lambda``); the simplest whose loss exceeds the best by at most ``se_multiplier`` standard errors of the
 paired difference is chosen. The standard error is the trajectory-cluster one (per-trajectory sums of
-the row differences), since rows of a trajectory are dependent. ``se_multiplier = 1`` is the rule's
-convention, fixed before any measurement.
+the row differences), since rows of a trajectory are dependent. The multiplier is 2, not the rule's
+conventional 1: on the calibration systems (random Linear systems with system seeds 1000-1799, N = 10, 20,
+50 x 250 steps; gym-shaped MLP systems of ``tests/stats/systems.py``, seeds 2000-2303), the 1-SE rule picked a
+kernel class on 28% / 10% / 11% of the linear datasets (each such pick costs the power of the linear test),
+the 2-SE rule on 5% / 1% / 6%; it picked the linear class on 7 of 16 nonlinear datasets with 1 SE and on 14
+of 16 with 2 SE, and on every one of them the linear ``l`` then rejected every lag, so
+:func:`~c2l_rl.stats.ab_criterion.find_valid_iv` fell back to the kernel ``l``
+(``benchmarks/results/stage1_design.md``, session 15). No exact-lag rate entered the choice.
 
 Examples:
     >>> import torch
@@ -58,8 +64,8 @@ from c2l_rl.stats.linalg import ridge_solve as _ridge_solve
 __all__ = ["PENALTIES", "SE_MULTIPLIER", "RegressionSelection", "candidate_name", "heldout_reduced_form_losses",
            "select_regression"]
 
-#: The one-standard-error rule's multiplier (fixed by convention, not tuned).
-SE_MULTIPLIER = 1.0
+#: The standard-error rule's multiplier (2: chosen on calibration systems, see the module docstring).
+SE_MULTIPLIER = 2.0
 #: Ridges on the nonlinear coefficients, simplest first (``inf``: the linear class); a fixed log grid.
 PENALTIES = (math.inf, 10.0, 1.0, 0.1, 0.01, 0.001)
 
