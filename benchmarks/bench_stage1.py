@@ -138,11 +138,16 @@ def _stage1_row(data, *, n_list, seed, regression="auto", instrument="state_acti
             p_hsic=[t.hsic_p_value for t in result.tests], pairs=result.num_pairs[0],
             p_placebo=[t.p_value for t in result.placebo], calibrated=result.calibrated,
             seconds=round(time.time() - t0, 2), cpu_seconds=round(time.process_time() - c0, 2),
+            chosen=result.regression,
+            selection=None if result.selection is None else dict(
+                candidate=result.selection.candidate, losses=dict(result.selection.losses),
+                standard_errors=dict(result.selection.standard_errors), fallback=result.selection.fallback),
         ))
     return out
 
 
-def _gym_jobs(rounds: int, envs, durations, distributions, size_per_round: int, kinds=("size", "accuracy")):
+def _gym_jobs(rounds: int, envs, durations, distributions, size_per_round: int, kinds=("size", "accuracy"),
+              seed_base: int = SEED_BASE):
     """Round-robin: each round adds ``size_per_round`` size datasets and one dataset per accuracy cell, per env.
 
     ``kinds`` keeps only some kinds of dataset; the seeds of the others do not move.
@@ -154,20 +159,21 @@ def _gym_jobs(rounds: int, envs, durations, distributions, size_per_round: int, 
         for env in envs:
             if "size" in kinds:
                 for j in range(size_per_round):
-                    yield ("size", env, 1, "normal", SEED_BASE + size_per_round * r + j)
+                    yield ("size", env, 1, "normal", seed_base + size_per_round * r + j)
             if "accuracy" not in kinds:
                 continue
             for d, dist in itertools.product(durations, distributions):
-                yield ("accuracy", env, d, dist, SEED_BASE + 1000 * d + 100 * ACCURACY_DISTRIBUTIONS.index(dist) + r)
+                yield ("accuracy", env, d, dist, seed_base + 1000 * d + 100 * ACCURACY_DISTRIBUTIONS.index(dist) + r)
 
 
 def run_gym(args):
     _one_thread()
-    path = RESULTS / "stage1_gym.jsonl"
+    path = RESULTS / (args.rows or "stage1_gym.jsonl")
     done = {(r["kind"], r["env"], r["d"], r["distribution"], r["seed"]) for r in _rows(path)}
     ns = sorted(int(n) for n in args.ns)
     for kind, env, d, dist, seed in _gym_jobs(args.rounds, args.envs, [int(x) for x in args.durations],
-                                              args.distributions, args.size_per_round, args.kinds):
+                                              args.distributions, args.size_per_round, args.kinds,
+                                              args.seed_base):
         if (kind, env, d, dist, seed) in done:
             continue
         data, collect_s = gym_dataset(env, d, dist, seed)
@@ -683,6 +689,8 @@ def main(argv=None):
     parser.add_argument("--datasets", type=int, default=20)
     parser.add_argument("--regressions", nargs="+", default=["auto"])
     parser.add_argument("--size-datasets", type=int, default=40, help="systems: duration-1 datasets")
+    parser.add_argument("--seed-base", type=int, default=SEED_BASE, help="gym: first dataset seed (fresh seeds)")
+    parser.add_argument("--rows", help="gym: the rows file under benchmarks/results (default stage1_gym.jsonl)")
     parser.add_argument("--out", help="report: also write the tables to this Markdown file")
     parser.add_argument("--results-md", help="report: rebuild this file's bench_stage1 blocks (RESULTS.md)")
     parser.add_argument("--kinds", nargs="+", default=["size", "accuracy"], choices=("size", "accuracy"),
