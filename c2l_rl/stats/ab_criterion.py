@@ -13,7 +13,11 @@ The parts, each in its own module:
   ``z_t = (s_{t-k}, a_{t-k-1})``: the action that produced ``s_{t-k}`` carries the confounders
   ``u_{t-k-1}, ...`` undiluted by the dynamics, and it is a valid instrument exactly when ``s_{t-k}``
   is, so the hypotheses are the same. ``instrument="state"`` is the paper's criterion ``z_t = s_{t-k}``.
-* **IV regression** ``l`` (``regression=``): ``"mlp"`` / ``"kernel"`` is the cross-fitted nonlinear
+* **IV regression** ``l`` (``regression=``): ``"auto"`` (default) chooses ``"linear"`` or ``"kernel"`` per
+  dataset by the held-out reduced-form loss at lag ``max_lag`` on the search's trajectory folds
+  (:mod:`c2l_rl.stats.model_selection`: nested ridge path, 2-SE rule), then falls back to ``"kernel"`` when the
+  linear ``l`` rejects every lag or fails the placebo check (``result.selection`` records both);
+  ``"mlp"`` / ``"kernel"`` is the cross-fitted nonlinear
   regression of :mod:`c2l_rl.stats.nonlinear_iv` (a BC network as wide as the experts plus Nystrom
   features of the state, fitted by 2SLS per lag; a trajectory's residual never depends on its own
   actions); ``"linear"`` is in-sample 2SLS (:class:`~c2l_rl.stats.iv_regression.LinearIVRegression`),
@@ -23,7 +27,9 @@ The parts, each in its own module:
   directions against Nystrom features of ``z``. With the nonlinear regression the moment test is the
   over-identification test in the instrument's null directions, which is insensitive to the error of
   ``l`` (see :mod:`c2l_rl.stats.moment_test` for why that is what makes it a calibrated test on the gym
-  envs); with the linear regression it is the classical over-identification test of the 2SLS fit.
+  envs); with the linear regression it is the incremental test of every direction of ``z_k`` against the
+  residual of 2SLS on the maintained instrument ``z_{k+1}`` (:mod:`c2l_rl.stats.incremental_test`; the classical
+  over-identification test of the in-sample fit is reported as ``"overid"``).
   ``test="auto"`` decides with the moment test for ``"state_action"`` (HSIC also runs and is
   reported), with HSIC for ``"state"``, and with both (Bonferroni) for a linear regression.
 
@@ -97,7 +103,7 @@ LINEAR_MOMENT = "incremental"
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
 INSTRUMENTS = ("state_action", "state")
-#: Accepted ``regression`` names (``"auto"`` = ``"kernel"``).
+#: Accepted ``regression`` names (``"auto"``: linear or kernel, chosen per dataset).
 REGRESSIONS = ("auto", "mlp", "kernel", "linear")
 #: Accepted ``test`` values.
 TESTS = ("auto", "moment", "hsic", "combined")
@@ -392,11 +398,12 @@ def find_valid_iv(
         seed: seeds the folds, the network and the random features; the same seed reproduces every number.
         instrument: ``"state_action"`` (``z = (s_{t-k}, a_{t-k-1})``, default) or ``"state"``
             (``z = s_{t-k}``, the paper's criterion).
-        regression: ``"auto"`` (= ``"kernel"``): cross-fitted 2SLS on linear and Nystrom features of the
+        regression: ``"auto"``: ``"linear"`` or ``"kernel"`` chosen from the data (module docstring;
+            ``result.selection``); ``"kernel"``: cross-fitted 2SLS on linear and Nystrom features of the
             state; ``"mlp"``: the same plus a cross-fitted BC network as wide as the experts (about 3x
-            the cost, no gain in the benchmarks); ``"linear"``: in-sample 2SLS with the classical
-            over-identification test (for linear experts); or an unfitted
-            :class:`~c2l_rl.stats.iv_regression.LinearIVRegression`.
+            the cost, no gain in the benchmarks); ``"linear"``: in-sample 2SLS with the incremental moment test
+            (for linear experts); or an unfitted
+            :class:`~c2l_rl.stats.iv_regression.LinearIVRegression` (in-sample 2SLS, incremental moment test).
         test: which tests decide: ``"moment"``, ``"hsic"``, ``"combined"`` (both, Bonferroni) or
             ``"auto"``: ``"combined"`` for a linear regression, else ``"moment"`` with
             ``instrument="state_action"`` and ``"hsic"`` with ``"state"``. Both tests always run and
