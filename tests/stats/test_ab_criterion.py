@@ -104,7 +104,9 @@ def test_flat_layout_and_packed_episodes_give_identical_results(regression):
     base = find_valid_iv(data, max_lag=3, regression=regression, seed=0)
     time_major = torch.arange(1800).reshape(6, 300).T.reshape(-1)  # trajectories interleaved step by step
     flat = data.reshape(-1)[time_major]
-    assert find_valid_iv(flat, max_lag=3, regression=regression, seed=0).p_values == base.p_values
+    # the same pairs and blocks; equal up to rounding (BLAS kernels may round differently on other memory layouts)
+    assert find_valid_iv(flat, max_lag=3, regression=regression, seed=0).p_values == pytest.approx(base.p_values,
+                                                                                                   rel=1e-9)
     rows = torch.zeros(3, 700, dtype=torch.long)  # two episodes per row, separated by done, then padding
     mask = torch.zeros(3, 700, dtype=torch.bool)
     for r in range(3):
@@ -112,7 +114,8 @@ def test_flat_layout_and_packed_episodes_give_identical_results(regression):
         mask[r, :600] = True
     packed = data.reshape(-1)[rows.reshape(-1)].reshape(3, 700)
     packed["collector", "mask"] = mask
-    assert find_valid_iv(packed, max_lag=3, regression=regression, seed=0).p_values == base.p_values
+    assert find_valid_iv(packed, max_lag=3, regression=regression, seed=0).p_values == pytest.approx(base.p_values,
+                                                                                                     rel=1e-9)
 
 
 def test_pairs_never_cross_an_episode_end():
@@ -120,7 +123,8 @@ def test_pairs_never_cross_an_episode_end():
     data = linear_tcn(4, 300, 2, "laplace", seed=2)
     base = find_valid_iv(data, max_lag=2, regression="linear", seed=0)
     glued = data.reshape(2, 600).clone()
-    assert find_valid_iv(glued, max_lag=2, regression="linear", seed=0).p_values == base.p_values
+    assert find_valid_iv(glued, max_lag=2, regression="linear", seed=0).p_values == pytest.approx(base.p_values,
+                                                                                                  rel=1e-9)
     glued["next", "done"][:] = False
     glued["next", "done"][:, -1] = True
     assert find_valid_iv(glued, max_lag=2, regression="linear", seed=0).num_pairs[0] == base.num_pairs[0] + 2 * 2
