@@ -467,11 +467,12 @@ def report_gym(path: Path | None = None, *, alpha: float | None = None) -> str:
 
 # --------------------------------------------------------------------------------------------- linear
 def fast_linear_dataset(duration: int, distribution: str, *, num_trajectories: int, max_steps: int, seed: int,
-                        scale: float = 0.5, system_seed: int = 0):
+                        scale: float = 0.5, system_seed: int = 0, action_cost: float = 20.0):
     """Linear-env demonstrations (LQR expert, ``ConfoundingNoise`` law) simulated directly in numpy.
 
     ``system_seed`` draws the system ``(A, B)`` (and so the LQR gain ``K``) as ``make_env("Linear",
-    system_seed=...)`` does; 0 is the shipped system.
+    system_seed=...)`` does; 0 is the shipped system. ``action_cost`` is the LQR's ``R = action_cost I``
+    (the env's default 20 gives slow closed loops; 1 gives faster ones, i.e. weaker long-lag instruments).
 
     >>> data = fast_linear_dataset(3, "laplace", num_trajectories=2, max_steps=5, seed=0, system_seed=7)
     >>> tuple(data.shape), tuple(data["observation"].shape)
@@ -482,7 +483,7 @@ def fast_linear_dataset(duration: int, distribution: str, *, num_trajectories: i
     from c2l_rl.envs.linear import LinearSystemEnv
     from c2l_rl.noise import sample_noise
 
-    env = LinearSystemEnv(state_dim=3, action_dim=2, seed=0, system_seed=system_seed)
+    env = LinearSystemEnv(state_dim=3, action_dim=2, seed=0, system_seed=system_seed, action_cost=action_cost)
     A, B, K = env.A, env.B, env.expert_gain.double().numpy()
     rng = np.random.default_rng(seed)
     N, T = num_trajectories, max_steps
@@ -584,16 +585,18 @@ def run_systems(args):
     from c2l_rl import find_valid_iv
 
     path = RESULTS / "stage1_systems.jsonl"
-    done = {(r["kind"], r["d"], r["system_seed"], r["N"], r["regression"]) for r in _rows(path)}
+    cost = float(args.action_cost)
+    done = {(r["kind"], r["d"], r["system_seed"], r["N"], r["regression"], r.get("action_cost", 20.0))
+            for r in _rows(path)}
     ns = sorted(int(n) for n in args.ns)
     for kind, d, i in _systems_jobs(args.size_datasets, args.datasets, [int(x) for x in args.durations]):
-        seed = SYSTEMS_SEED_BASE + 1000 * d + i
+        seed = args.systems_seed_base + 1000 * d + i
         dist = SYSTEMS_DISTRIBUTIONS[i % len(SYSTEMS_DISTRIBUTIONS)]
-        todo = [(n, reg) for n in ns for reg in args.regressions if (kind, d, seed, n, reg) not in done]
+        todo = [(n, reg) for n in ns for reg in args.regressions if (kind, d, seed, n, reg, cost) not in done]
         if not todo:
             continue
         data = fast_linear_dataset(d, dist, num_trajectories=max(ns), max_steps=SYSTEMS_STEPS, seed=seed,
-                                   system_seed=seed)
+                                   system_seed=seed, action_cost=cost)
         for n, reg in todo:
             t0, c0 = time.time(), time.process_time()
             with warnings.catch_warnings():
@@ -602,6 +605,7 @@ def run_systems(args):
             sel = result.selection
             _append(path, dict(
                 kind=kind, d=d, distribution=dist, system_seed=seed, N=n, steps=SYSTEMS_STEPS, regression=reg,
+                action_cost=cost,
                 chosen=result.regression, lag=result.lag, alpha=result.alpha, p=result.p_values,
                 p_placebo=[t.p_value for t in result.placebo], calibrated=result.calibrated,
                 selection=None if sel is None else dict(candidate=sel.candidate, losses=dict(sel.losses),
@@ -650,8 +654,12 @@ def report_systems() -> str:
     rows = _rows(RESULTS / "stage1_systems.jsonl")
     if not rows:
         return ""
-    text = ("\n**Random Linear systems** (`bench_stage1.py systems`): exact lag d - 1 (datasets answering it / "
-            "datasets), size at the default level, the class of `l` used\n\n" + systems_block(rows))
+    text = ""
+    for cost in sorted({r.get("action_cost", 20.0) for r in rows}, reverse=True):
+        sel = [r for r in rows if r.get("action_cost", 20.0) == cost]
+        text += (f"\n**Random Linear systems, LQR action cost {cost:g}** (`bench_stage1.py systems`): exact lag d - 1 "
+                 "(datasets answering it / datasets), size at the default level, the class of `l` used\n\n"
+                 + systems_block(sel))
     print(text)
     return text
 
@@ -690,6 +698,8 @@ def main(argv=None):
     parser.add_argument("--regressions", nargs="+", default=["auto"])
     parser.add_argument("--size-datasets", type=int, default=40, help="systems: duration-1 datasets")
     parser.add_argument("--seed-base", type=int, default=SEED_BASE, help="gym: first dataset seed (fresh seeds)")
+    parser.add_argument("--systems-seed-base", type=int, default=SYSTEMS_SEED_BASE, help="systems: seed base")
+    parser.add_argument("--action-cost", type=float, default=20.0, help="systems: the LQR action cost")
     parser.add_argument("--rows", help="gym: the rows file under benchmarks/results (default stage1_gym.jsonl)")
     parser.add_argument("--out", help="report: also write the tables to this Markdown file")
     parser.add_argument("--results-md", help="report: rebuild this file's bench_stage1 blocks (RESULTS.md)")
