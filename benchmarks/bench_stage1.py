@@ -584,10 +584,13 @@ def run_systems(args):
     _one_thread()
     from c2l_rl import find_valid_iv
 
+    from c2l_rl.provenance import BENCHMARK_CODE, code_version
+
     path = RESULTS / "stage1_systems.jsonl"
     cost = float(args.action_cost)
+    code = code_version(BENCHMARK_CODE)  # rows of other code are redone (the report keeps the latest per cell)
     done = {(r["kind"], r["d"], r["system_seed"], r["N"], r["regression"], r.get("action_cost", 20.0))
-            for r in _rows(path)}
+            for r in _rows(path) if r.get("code") == code}
     ns = sorted(int(n) for n in args.ns)
     for kind, d, i in _systems_jobs(args.size_datasets, args.datasets, [int(x) for x in args.durations]):
         seed = args.systems_seed_base + 1000 * d + i
@@ -650,8 +653,22 @@ def systems_block(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def latest_systems_rows(rows: list[dict]) -> list[dict]:
+    """The last row of each (kind, d, system, N, regression, action cost): a rerun with newer code replaces it.
+
+    >>> rows = [dict(kind="size", d=1, system_seed=1, N=10, regression="auto", lag=2), dict(kind="size", d=1,
+    ...         system_seed=1, N=10, regression="auto", lag=1)]
+    >>> [r["lag"] for r in latest_systems_rows(rows)]
+    [1]
+    """
+    last = {}
+    for r in rows:
+        last[(r["kind"], r["d"], r["system_seed"], r["N"], r["regression"], r.get("action_cost", 20.0))] = r
+    return list(last.values())
+
+
 def report_systems() -> str:
-    rows = _rows(RESULTS / "stage1_systems.jsonl")
+    rows = latest_systems_rows(_rows(RESULTS / "stage1_systems.jsonl"))
     if not rows:
         return ""
     text = ""

@@ -28,8 +28,11 @@ The parts, each in its own module:
   over-identification test in the instrument's null directions, which is insensitive to the error of
   ``l`` (see :mod:`c2l_rl.stats.moment_test` for why that is what makes it a calibrated test on the gym
   envs); with the linear regression it is the incremental test of every direction of ``z_k`` against the
-  residual of 2SLS on the maintained instrument ``z_{k+1}`` (:mod:`c2l_rl.stats.incremental_test`; the classical
-  over-identification test of the in-sample fit is reported as ``"overid"``).
+  residual of 2SLS on the maintained instrument ``z_{k+1}`` (:mod:`c2l_rl.stats.incremental_test`), or, where
+  ``z_{k+1}`` is a weak instrument for ``s_t`` (Cragg-Donald statistic below :data:`WEAK_INSTRUMENT_CD`), the
+  continuously-updated J test of ``(z_k, z_{k+1})`` (:mod:`c2l_rl.stats.robust_moment_test`), which 2SLS's weak-
+  instrument bias does not fool; the classical over-identification test of the in-sample fit is reported as
+  ``"overid"``.
   ``test="auto"`` decides with the moment test for ``"state_action"`` (HSIC also runs and is
   reported), with HSIC for ``"state"``, and with both (Bonferroni) for a linear regression.
 
@@ -76,6 +79,8 @@ from tensordict.utils import NestedKey
 from c2l_rl.episodes import EpisodeTable, episode_folds, episode_table
 from c2l_rl.stats.block_null import MIN_BLOCKS, BlockWaldResult, block_hsic_test, bonferroni
 from c2l_rl.stats.incremental_test import incremental_moment_test
+from c2l_rl.stats.instrument_strength import instrument_strength
+from c2l_rl.stats.robust_moment_test import cue_j_test
 from c2l_rl.stats.iv_regression import LinearIVRegression
 from c2l_rl.stats.kernels import KernelFeatureMap
 from c2l_rl.stats.model_selection import RegressionSelection, heldout_reduced_form_losses, select_regression
@@ -99,6 +104,10 @@ __all__ = [
 #: The linear path's deciding moment test: ``"incremental"`` (every direction of ``z_k``, ``l`` fitted on
 #: ``z_{k+1}``: :mod:`c2l_rl.stats.incremental_test`) or ``"overid"`` (the in-sample 2SLS over-identification test).
 LINEAR_MOMENT = "incremental"
+#: Below this Cragg-Donald statistic of the maintained ``z_{k+1}`` (Stock & Yogo's rule of thumb for a weak
+#: instrument, fixed by convention) the linear path decides with the continuously-updated J test
+#: (:mod:`c2l_rl.stats.robust_moment_test`) instead of the incremental test; ``None`` never switches.
+WEAK_INSTRUMENT_CD: float | None = 10.0
 #: Largest default level of a lag's test (the default is ``min(DEFAULT_ALPHA, 10 / n)``).
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
@@ -259,8 +268,16 @@ class _Search:
         if rows.numel() < 2 * (self.series.shape[1] + 1):
             return BlockWaldResult(math.nan, 0, math.nan, 0, f"{rows.numel()} pairs have the maintained z_{k + 1}")
         members = table.blocks(rows, first_step=k + 1 + history, block_length=self.block_length)
-        return incremental_moment_test(table.observation[rows], table.action[rows], self.series[rows - k],
-                                       self.series[rows - k - 1], members)
+        s, a, z_k, z_next = table.observation[rows], table.action[rows], self.series[rows - k], self.series[rows - k - 1]
+        if WEAK_INSTRUMENT_CD is not None:
+            cd = instrument_strength(s, z_next).cragg_donald
+            if cd < WEAK_INSTRUMENT_CD:  # 2SLS on a weak z_{k+1} is biased towards OLS: the robust J test
+                result = cue_j_test(s, a, torch.cat([z_k, z_next], 1), members)
+                note = (f"z_{k + 1} weak (Cragg-Donald {cd:.3g} < {WEAK_INSTRUMENT_CD:g}): continuously-updated J "
+                        f"on (z_{k}, z_{k + 1})")
+                return BlockWaldResult(result.statistic, result.df, result.p_value, result.num_blocks,
+                                       result.note or note)
+        return incremental_moment_test(s, a, z_k, z_next, members)
 
     def lag_test(self, k: int, alpha: float) -> LagTest:
         table, history = self.table, self.history
@@ -287,7 +304,8 @@ class _Search:
             overid_note = overid.note or "2SLS over-identification, raw instrument"
             if LINEAR_MOMENT == "incremental":
                 moment = self._incremental(k)
-                note = moment.note or f"every direction of z_{k}, l by 2SLS on z_{k + 1} (maintained)"
+                note = moment.note if moment.note and moment.ran and "J" in moment.note else (
+                    moment.note or f"every direction of z_{k}, l by 2SLS on z_{k + 1} (maintained)")
                 outcomes.append(TestOutcome("moment", moment.statistic, moment.df, moment.p_value,
                                             used=self.test in ("moment", "combined"), note=note))
                 outcomes.append(TestOutcome("overid", overid.statistic, overid.df, overid.p_value, used=False,

@@ -36,14 +36,15 @@ def _as_tensordict(obs: np.ndarray, act: np.ndarray, expert: np.ndarray | None =
 
 
 def linear_tcn(num_trajectories, steps, duration, distribution, *, seed, scale=0.5, state_noise=0.1,
-               state_noise_distribution="normal", policy=None, system_seed=0):
+               state_noise_distribution="normal", policy=None, system_seed=0, action_cost=20.0):
     """k-TCN demonstrations of the Linear env's system (``[N, T]`` layout).
 
     ``a_t = pi(s_t) + scale * sum_{j<d} u_{t-j}``, ``s_{t+1} = A s_t + B a_t + e_t``; ``pi`` is the LQR
     expert unless ``policy`` (numpy ``[N, ds] -> [N, da]``) is given. ``system_seed`` draws ``(A, B)`` (and
-    so the LQR gain) as ``make_env("Linear", system_seed=...)`` does; 0 is the shipped system.
+    so the LQR gain) as ``make_env("Linear", system_seed=...)`` does; 0 is the shipped system. ``action_cost``
+    is the LQR's ``R = action_cost I`` (1: fast closed loops, weak long-lag instruments).
     """
-    env = LinearSystemEnv(seed=0, system_seed=system_seed)
+    env = LinearSystemEnv(seed=0, system_seed=system_seed, action_cost=action_cost)
     A, B, K = env.A, env.B, env.expert_gain.double().numpy()
     policy = policy or (lambda s: -s @ K.T)
     rng = np.random.default_rng(seed)
