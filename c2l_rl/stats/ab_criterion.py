@@ -13,7 +13,11 @@ The parts, each in its own module:
   ``z_t = (s_{t-k}, a_{t-k-1})``: the action that produced ``s_{t-k}`` carries the confounders
   ``u_{t-k-1}, ...`` undiluted by the dynamics, and it is a valid instrument exactly when ``s_{t-k}``
   is, so the hypotheses are the same. ``instrument="state"`` is the paper's criterion ``z_t = s_{t-k}``.
-* **IV regression** ``l`` (``regression=``): ``"mlp"`` / ``"kernel"`` is the cross-fitted nonlinear
+* **IV regression** ``l`` (``regression=``): ``"auto"`` (default) chooses ``"linear"`` or ``"kernel"`` per
+  dataset by the held-out reduced-form loss at lag ``max_lag`` on the search's trajectory folds
+  (:mod:`c2l_rl.stats.model_selection`: nested ridge path, 2-SE rule), then falls back to ``"kernel"`` when the
+  linear ``l`` rejects every lag or fails the placebo check (``result.selection`` records both);
+  ``"mlp"`` / ``"kernel"`` is the cross-fitted nonlinear
   regression of :mod:`c2l_rl.stats.nonlinear_iv` (a BC network as wide as the experts plus Nystrom
   features of the state, fitted by 2SLS per lag; a trajectory's residual never depends on its own
   actions); ``"linear"`` is in-sample 2SLS (:class:`~c2l_rl.stats.iv_regression.LinearIVRegression`),
@@ -23,7 +27,12 @@ The parts, each in its own module:
   directions against Nystrom features of ``z``. With the nonlinear regression the moment test is the
   over-identification test in the instrument's null directions, which is insensitive to the error of
   ``l`` (see :mod:`c2l_rl.stats.moment_test` for why that is what makes it a calibrated test on the gym
-  envs); with the linear regression it is the classical over-identification test of the 2SLS fit.
+  envs); with the linear regression it is the incremental test of every direction of ``z_k`` against the
+  residual of 2SLS on the maintained instrument ``z_{k+1}`` (:mod:`c2l_rl.stats.incremental_test`), or, where
+  ``z_{k+1}`` is a weak instrument for ``s_t`` (Cragg-Donald statistic below :data:`WEAK_INSTRUMENT_CD`), the
+  continuously-updated J test of ``(z_k, z_{k+1})`` (:mod:`c2l_rl.stats.robust_moment_test`), which 2SLS's weak-
+  instrument bias does not fool; the classical over-identification test of the in-sample fit is reported as
+  ``"overid"``.
   ``test="auto"`` decides with the moment test for ``"state_action"`` (HSIC also runs and is
   reported), with HSIC for ``"state"``, and with both (Bonferroni) for a linear regression.
 
@@ -58,6 +67,7 @@ Examples:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import warnings
 
@@ -68,8 +78,12 @@ from tensordict.utils import NestedKey
 
 from c2l_rl.episodes import EpisodeTable, episode_folds, episode_table
 from c2l_rl.stats.block_null import MIN_BLOCKS, BlockWaldResult, block_hsic_test, bonferroni
+from c2l_rl.stats.incremental_test import incremental_moment_test
+from c2l_rl.stats.instrument_strength import instrument_strength
+from c2l_rl.stats.robust_moment_test import cue_j_test
 from c2l_rl.stats.iv_regression import LinearIVRegression
 from c2l_rl.stats.kernels import KernelFeatureMap
+from c2l_rl.stats.model_selection import RegressionSelection, heldout_reduced_form_losses, select_regression
 from c2l_rl.stats.moment_test import (
     DEFAULT_NUM_DIRECTIONS,
     _principal_basis,
@@ -87,11 +101,18 @@ __all__ = [
     "IVSearchResult", "LagTest", "default_alpha", "find_valid_iv",
 ]
 
+#: The linear path's deciding moment test: ``"incremental"`` (every direction of ``z_k``, ``l`` fitted on
+#: ``z_{k+1}``: :mod:`c2l_rl.stats.incremental_test`) or ``"overid"`` (the in-sample 2SLS over-identification test).
+LINEAR_MOMENT = "incremental"
+#: Below this Cragg-Donald statistic of the maintained ``z_{k+1}`` (Stock & Yogo's rule of thumb for a weak
+#: instrument, fixed by convention) the linear path decides with the continuously-updated J test
+#: (:mod:`c2l_rl.stats.robust_moment_test`) instead of the incremental test; ``None`` never switches.
+WEAK_INSTRUMENT_CD: float | None = 10.0
 #: Largest default level of a lag's test (the default is ``min(DEFAULT_ALPHA, 10 / n)``).
 DEFAULT_ALPHA = 0.01
 #: Accepted ``instrument`` values.
 INSTRUMENTS = ("state_action", "state")
-#: Accepted ``regression`` names (``"auto"`` = ``"kernel"``).
+#: Accepted ``regression`` names (``"auto"``: linear or kernel, chosen per dataset).
 REGRESSIONS = ("auto", "mlp", "kernel", "linear")
 #: Accepted ``test`` values.
 TESTS = ("auto", "moment", "hsic", "combined")
@@ -155,8 +176,7 @@ def _check_regression(regression):
     if isinstance(regression, LinearIVRegression):
         return "linear", copy.deepcopy(regression)
     if isinstance(regression, str) and regression in REGRESSIONS:
-        name = "kernel" if regression == "auto" else regression
-        return name, LinearIVRegression() if name == "linear" else None
+        return regression, LinearIVRegression() if regression == "linear" else None
     raise ValueError(
         f"regression must be one of {REGRESSIONS} or an unfitted LinearIVRegression to copy; got {regression!r}."
     )
@@ -191,7 +211,9 @@ class _Search:
                 s, kind="nystrom", num_features=min(NULL_STATE_FEATURES, table.num_steps), seed=seeds[3]
             )(s).double()
             ones = torch.ones(table.num_steps, 1, dtype=torch.float64)
-            self.state_aug = torch.cat([ones, _standardise(s, s), null_state], 1)
+            s_std = _standardise(s, s)
+            self.num_state = s_std.shape[1]
+            self.state_aug = torch.cat([ones, s_std, null_state], 1)
             self.instrument_aug = torch.cat([ones, self.instrument_all], 1)
             self.num_folds = folds
             # per-fold Grams over every row, once; a lag subtracts the few rows it cannot use
@@ -200,6 +222,25 @@ class _Search:
             self.iv = CrossFittedIV(features=regression, seed=seeds[4]).prepare(table, self.episode_fold)
         else:
             self.series_gram = self.series.T @ self.series
+
+    def choose_regression(self, lag: int) -> RegressionSelection:
+        """``regression="auto"``: linear or kernel ``l`` by the held-out reduced-form loss at ``lag``
+        (:mod:`c2l_rl.stats.model_selection`), on the search's trajectory folds and instrument features."""
+        table, history = self.table, self.history
+        rows = table.lagged_rows(lag, history=history)
+        _, inst_grams = self._lag_grams(lag)
+        W = self.instrument_all[rows - lag]
+        fold = self.row_fold[rows]
+        present = sorted(int(f) for f in torch.unique(fold))
+        grams = [inst_grams[f] for f in present]
+        losses = heldout_reduced_form_losses(W, self.iv.bases_[0][rows], table.action[rows], fold,
+                                             num_linear=self.num_state, instrument_grams=grams)
+        return select_regression(losses, table.episode[rows], lag=lag, num_folds=len(present))
+
+    def use_linear(self, model: LinearIVRegression) -> None:
+        """Switches the search to the linear 2SLS path (after :meth:`choose_regression` chose it)."""
+        self.regression, self.linear = "linear", model
+        self.series_gram = self.series.T @ self.series
 
     @staticmethod
     def _gram(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -218,6 +259,25 @@ class _Search:
             state.append(self.state_grams[f] - self._gram(self.state_aug, mine & state_out))
             inst.append(self.instrument_grams[f] - self._gram(self.instrument_aug, mine & inst_out))
         return state, inst
+
+    def _incremental(self, k: int) -> BlockWaldResult:
+        """The linear path's moment test of lag ``k``: :func:`~c2l_rl.stats.incremental_test.incremental_moment_test`
+        on the pairs that also have the maintained instrument ``z_{k+1}``."""
+        table, history = self.table, self.history
+        rows = table.lagged_rows(k + 1, history=history)
+        if rows.numel() < 2 * (self.series.shape[1] + 1):
+            return BlockWaldResult(math.nan, 0, math.nan, 0, f"{rows.numel()} pairs have the maintained z_{k + 1}")
+        members = table.blocks(rows, first_step=k + 1 + history, block_length=self.block_length)
+        s, a, z_k, z_next = table.observation[rows], table.action[rows], self.series[rows - k], self.series[rows - k - 1]
+        if WEAK_INSTRUMENT_CD is not None:
+            cd = instrument_strength(s, z_next).cragg_donald
+            if cd < WEAK_INSTRUMENT_CD:  # 2SLS on a weak z_{k+1} is biased towards OLS: the robust J test
+                result = cue_j_test(s, a, torch.cat([z_k, z_next], 1), members)
+                note = (f"z_{k + 1} weak (Cragg-Donald {cd:.3g} < {WEAK_INSTRUMENT_CD:g}): continuously-updated J "
+                        f"on (z_{k}, z_{k + 1})")
+                return BlockWaldResult(result.statistic, result.df, result.p_value, result.num_blocks,
+                                       result.note or note)
+        return incremental_moment_test(s, a, z_k, z_next, members)
 
     def lag_test(self, k: int, alpha: float) -> LagTest:
         table, history = self.table, self.history
@@ -240,10 +300,19 @@ class _Search:
         if self.regression == "linear":
             fit = self.linear.fit_lagged(table, self.series, k, history=history, series_gram=self.series_gram)
             residual = fit.residual
-            moment = linear_moment_test(fit, self.series.shape[1], members)
-            outcomes.append(TestOutcome("moment", moment.statistic, moment.df, moment.p_value,
-                                        used=self.test in ("moment", "combined"),
-                                        note=moment.note or "2SLS over-identification, raw instrument"))
+            overid = linear_moment_test(fit, self.series.shape[1], members)
+            overid_note = overid.note or "2SLS over-identification, raw instrument"
+            if LINEAR_MOMENT == "incremental":
+                moment = self._incremental(k)
+                note = moment.note if moment.note and moment.ran and "J" in moment.note else (
+                    moment.note or f"every direction of z_{k}, l by 2SLS on z_{k + 1} (maintained)")
+                outcomes.append(TestOutcome("moment", moment.statistic, moment.df, moment.p_value,
+                                            used=self.test in ("moment", "combined"), note=note))
+                outcomes.append(TestOutcome("overid", overid.statistic, overid.df, overid.p_value, used=False,
+                                            note=overid_note))
+            else:
+                outcomes.append(TestOutcome("moment", overid.statistic, overid.df, overid.p_value,
+                                            used=self.test in ("moment", "combined"), note=overid_note))
             basis = _principal_basis(residual.T @ residual / n)  # drop degenerate directions only
             tested = residual if basis.shape[1] == residual.shape[1] else residual @ basis
         else:
@@ -347,11 +416,12 @@ def find_valid_iv(
         seed: seeds the folds, the network and the random features; the same seed reproduces every number.
         instrument: ``"state_action"`` (``z = (s_{t-k}, a_{t-k-1})``, default) or ``"state"``
             (``z = s_{t-k}``, the paper's criterion).
-        regression: ``"auto"`` (= ``"kernel"``): cross-fitted 2SLS on linear and Nystrom features of the
+        regression: ``"auto"``: ``"linear"`` or ``"kernel"`` chosen from the data (module docstring;
+            ``result.selection``); ``"kernel"``: cross-fitted 2SLS on linear and Nystrom features of the
             state; ``"mlp"``: the same plus a cross-fitted BC network as wide as the experts (about 3x
-            the cost, no gain in the benchmarks); ``"linear"``: in-sample 2SLS with the classical
-            over-identification test (for linear experts); or an unfitted
-            :class:`~c2l_rl.stats.iv_regression.LinearIVRegression`.
+            the cost, no gain in the benchmarks); ``"linear"``: in-sample 2SLS with the incremental moment test
+            (for linear experts); or an unfitted
+            :class:`~c2l_rl.stats.iv_regression.LinearIVRegression` (in-sample 2SLS, incremental moment test).
         test: which tests decide: ``"moment"``, ``"hsic"``, ``"combined"`` (both, Bonferroni) or
             ``"auto"``: ``"combined"`` for a linear regression, else ``"moment"`` with
             ``instrument="state_action"`` and ``"hsic"`` with ``"state"``. Both tests always run and
@@ -391,8 +461,6 @@ def find_valid_iv(
     if test not in TESTS:
         raise ValueError(f"test must be one of {TESTS}; got {test!r}.")
     name, model = _check_regression(regression)
-    if test == "auto":
-        test = "combined" if name == "linear" else ("moment" if instrument == "state_action" else "hsic")
     folds = check_int("folds", folds, minimum=2)
     num_directions = check_int("num_directions", num_directions, minimum=1)
     placebo_lags = check_int("placebo_lags", placebo_lags, minimum=0)
@@ -413,14 +481,36 @@ def find_valid_iv(
     n_max = int(table.lagged_rows(1, history=history).numel())
     alpha = default_alpha(n_max) if alpha is None else alpha
     block_length = default_block_length(n_max, max_lag) if block_length is None else block_length
-    search = _Search(table, instrument=instrument, regression=name, model=model, test=test,
-                     block_length=block_length, folds=folds, num_directions=num_directions, seed=seed)
-    tests = tuple(search.lag_test(k, alpha) for k in range(1, max_lag + 1))
-    lag = next((t.lag for t in tests if not t.reject), None)
-    placebo, placebo_note = _placebo_tests(search, max_lag, placebo_lags, alpha)
+    search = _Search(table, instrument=instrument, regression="kernel" if name == "auto" else name, model=model,
+                     test=test, block_length=block_length, folds=folds, num_directions=num_directions, seed=seed)
+    selection = None
+    if name == "auto":
+        selection = search.choose_regression(max_lag)
+        name = selection.chosen
+        if name == "linear":
+            model = LinearIVRegression()
+            search.use_linear(model)
+    test_arg = test
+    if test == "auto":
+        test = "combined" if name == "linear" else ("moment" if instrument == "state_action" else "hsic")
+    search.test = test
+    tests, lag, placebo, placebo_note = _run(search, max_lag, placebo_lags, alpha)
+    if selection is not None and name == "linear" and (lag is None or _placebo_rejects(placebo, alpha)):
+        # the linear l fails its own checks (every lag rejected, or the placebo lags): a misfit the held-out
+        # criterion could not resolve; the kernel path's test does not depend on l's error
+        why = "every lag 1..%d was rejected" % max_lag if lag is None else "the placebo check rejected"
+        selection = dataclasses.replace(selection, chosen="kernel",
+                                        fallback=f"the linear l failed ({why}): kernel l used instead")
+        name = "kernel"
+        search.regression = "kernel"
+        if test_arg == "auto":
+            test = "moment" if instrument == "state_action" else "hsic"
+        search.test = test
+        tests, lag, placebo, placebo_note = _run(search, max_lag, placebo_lags, alpha)
     details = (("folds", folds if name != "linear" else 0), ("num_directions", num_directions))
     result = IVSearchResult(lag=lag, alpha=alpha, tests=tests, regression=name, instrument=instrument, test=test,
-                            block_length=block_length, details=details, placebo=placebo, placebo_note=placebo_note)
+                            block_length=block_length, details=details, placebo=placebo, placebo_note=placebo_note,
+                            selection=selection)
     if lag is None:
         warnings.warn(_ALL_REJECTED.format(max_lag=max_lag, alpha=alpha, misfit=_MISFIT[name]), stacklevel=2)
     if result.calibrated is False:
@@ -428,6 +518,18 @@ def find_valid_iv(
             lags=", ".join(str(t.lag) for t in placebo), p=result.placebo_p_value, alpha=alpha,
             longest=max_lag + 1, lag=lag, misfit=_MISFIT[name]), stacklevel=2)
     return result
+
+
+def _run(search: _Search, max_lag: int, placebo_lags: int, alpha: float):
+    """Every lag's test, the answer, and the placebo tests."""
+    tests = tuple(search.lag_test(k, alpha) for k in range(1, max_lag + 1))
+    lag = next((t.lag for t in tests if not t.reject), None)
+    placebo, placebo_note = _placebo_tests(search, max_lag, placebo_lags, alpha)
+    return tests, lag, placebo, placebo_note
+
+
+def _placebo_rejects(placebo: tuple[LagTest, ...], alpha: float) -> bool:
+    return bool(placebo) and bonferroni([t.p_value for t in placebo]) <= alpha
 
 
 def _placebo_tests(search: _Search, max_lag: int, count: int, alpha: float) -> tuple[tuple[LagTest, ...], str]:
