@@ -385,10 +385,12 @@ def placebo_accuracy_block(rows: list[dict]) -> str:
 
 
 #: The RESULTS.md blocks this script generates (``<!-- BEGIN bench_stage1: <name> -->``): name -> builder
-#: from the rows of ``stage1_gym.jsonl``. ``tests/test_results_md.py`` rebuilds them from the committed rows.
+#: from the rows of ``stage1_gym.jsonl`` (the systems block reads ``stage1_systems.jsonl``).
+#: ``tests/test_results_md.py`` rebuilds them from the committed rows.
 RESULTS_MD_BLOCKS = {"size by component test (N = 10 and 50)": size_block, "accuracy at N = 50": accuracy_block,
                      "placebo check (duration 1)": placebo_block,
-                     "placebo check (accuracy datasets)": placebo_accuracy_block}
+                     "placebo check (accuracy datasets)": placebo_accuracy_block,
+                     "random Linear systems": lambda rows: systems_markdown(rows)}  # its own rows file
 BLOCK_SOURCE = "bench_stage1"
 
 
@@ -668,6 +670,13 @@ def latest_systems_rows(rows: list[dict]) -> list[dict]:
 
 
 def report_systems() -> str:
+    text = systems_markdown()
+    print(text)
+    return text
+
+
+def systems_markdown(_gym_rows=None) -> str:
+    """The random-Linear-systems tables from ``stage1_systems.jsonl`` (a RESULTS.md block; gym rows unused)."""
     rows = latest_systems_rows(_rows(RESULTS / "stage1_systems.jsonl"))
     if not rows:
         return ""
@@ -677,8 +686,7 @@ def report_systems() -> str:
         text += (f"\n**Random Linear systems, LQR action cost {cost:g}** (`bench_stage1.py systems`): exact lag d - 1 "
                  "(datasets answering it / datasets), size at the default level, the class of `l` used\n\n"
                  + systems_block(sel))
-    print(text)
-    return text
+    return text.lstrip("\n")
 
 
 # ----------------------------------------------------------------------------------------------- cost

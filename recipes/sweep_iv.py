@@ -83,6 +83,9 @@ def identify(cfg: dict) -> dict:
         "alpha": result.alpha,
         "placebo_p_value": result.placebo_p_value,
         "calibrated": result.calibrated,
+        "regression": result.regression,  # the class of l used (regression="auto" chooses it per dataset)
+        "regression_losses": result.regression_losses,
+        "regression_fallback": result.selection.fallback if result.selection is not None else None,
         "num_pairs": result.num_pairs,
         "num_steps": int(subset.get(("collector", "mask")).sum()),
         "dataset_seed": seed,

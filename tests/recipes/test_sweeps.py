@@ -44,6 +44,7 @@ def test_iv_multirun_writes_one_row_per_cell_and_a_rerun_skips_them(tmp_path, co
         assert row["exact"] == (row["lag"] == 2) and row["valid"] == (row["lag"] is not None and row["lag"] >= 2)
         assert row["num_steps"] == row["num_trajectories"] * 120  # Linear episodes run to the cap
         assert row["code"].startswith("c2l_rl ") and row["settings"]["max_steps"] == 120
+        assert row["regression"] in ("linear", "kernel") and "regression_losses" in row
     # Both N share the dataset of rep 0, collected once at max_trajectories = 20.
     datasets = [p for p in (tmp_path / "data" / "Linear").iterdir() if p.is_dir()]
     assert len(datasets) == 1 and {r["dataset"] for r in rows.values()} == {datasets[0].name}
