@@ -184,7 +184,8 @@ def test_custom_keys_and_test_options():
     keys = {"observation": "state", "action": "commanded"}
     result = find_valid_iv(renamed, max_lag=3, seed=0, keys=keys)
     assert result.lag == 2
-    assert result.p_values == find_valid_iv(data, max_lag=3, seed=0).p_values
+    # the same numbers up to rounding (a renamed clone may sit in memory another way; BLAS may round differently)
+    assert result.p_values == pytest.approx(find_valid_iv(data, max_lag=3, seed=0).p_values, rel=1e-9)
     hsic_only = find_valid_iv(renamed, max_lag=3, seed=0, test="hsic", keys=keys)
     assert hsic_only.p_values == [t.hsic_p_value for t in hsic_only.tests]
     combined = find_valid_iv(renamed, max_lag=3, seed=0, test="combined", keys=keys)
