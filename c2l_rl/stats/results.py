@@ -221,6 +221,8 @@ class IVSearchResult:
             elif t.lag == self.lag:
                 decision += "  <- instrument s_{t-%d}" % t.lag
             lines.append(f"{row}  {decision}")
+        lines.append(f"p-value decides: a lag fails when it is below alpha = {self.alpha:.3g}. It combines the tests "
+                     "marked *; a test without * is only reported, and its p-value decides nothing.")
         first_notes = {o.name: o.note for o in self.tests[0].tests if o.note and o.ran} if self.tests else {}
         for name, note in first_notes.items():
             lines.append(f"{name}: {note}")
