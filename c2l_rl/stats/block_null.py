@@ -40,6 +40,7 @@ import torch
 from scipy import stats as _sps
 
 from c2l_rl.stats.hsic import three_cumulant_p_value
+from c2l_rl.stats.linalg import column_mean
 
 __all__ = ["MIN_BLOCKS", "MIN_SPARE_BLOCKS", "BlockWaldResult", "block_hsic_test", "block_wald_test", "bonferroni"]
 
@@ -73,10 +74,6 @@ class BlockWaldResult:
         return not math.isnan(self.p_value)
 
 
-def _col_mean(x: torch.Tensor) -> torch.Tensor:
-    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
-
-
 def block_wald_test(summands: torch.Tensor, members: torch.Tensor) -> BlockWaldResult:
     """Wald test of ``E[h_t] = 0`` with the block covariance of serially dependent summands.
 
@@ -92,7 +89,7 @@ def block_wald_test(summands: torch.Tensor, members: torch.Tensor) -> BlockWaldR
     n, m = summands.shape
     nb, width = members.shape
     h = summands.double()
-    h_bar = _col_mean(h)
+    h_bar = column_mean(h)
     sums = h[members].sum(1) - width * h_bar[None, :]
     cov = sums.T @ sums / (nb * width)
     eigval, eigvec = torch.linalg.eigh(cov)
@@ -122,7 +119,7 @@ def block_hsic_test(
         ``(statistic, p_value)``.
     """
     n = phi.shape[0]
-    phi = phi - _col_mean(phi)  # with centred phi, phi' psi = phi' psi_c: psi needs no centring
+    phi = phi - column_mean(phi)  # with centred phi, phi' psi = phi' psi_c: psi needs no centring
     nb, width = members.shape
     in_block = torch.zeros(n, dtype=torch.bool)
     in_block[members.reshape(-1)] = True

@@ -46,6 +46,7 @@ import math
 import torch
 
 from c2l_rl.stats.block_null import MIN_SPARE_BLOCKS, BlockWaldResult, block_wald_test
+from c2l_rl.stats.linalg import column_mean, standardised_columns
 from c2l_rl.stats.linalg import ridge_solve as _ridge_solve
 
 __all__ = ["incremental_moment_test"]
@@ -53,18 +54,6 @@ __all__ = ["incremental_moment_test"]
 #: Moments per block of the null at most (as in :mod:`c2l_rl.stats.moment_test`).
 _BLOCKS_PER_MOMENT = 4
 _RANK_RTOL = 1e-10
-
-
-def _col_mean(x: torch.Tensor) -> torch.Tensor:
-    """Column means as one matrix-vector product (the same sums whatever the layout of the data)."""
-    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
-
-
-def _centred_standardised(x: torch.Tensor) -> torch.Tensor:
-    x = x - _col_mean(x)
-    scale = _col_mean(x.pow(2)).sqrt()
-    keep = scale > 1e-12
-    return x[:, keep] / scale[keep]
 
 
 def _principal(gram: torch.Tensor, keep: int) -> torch.Tensor:
@@ -110,10 +99,10 @@ def incremental_moment_test(
             raise ValueError(f"{name} must be a [n, k] matrix with n = {n} rows; got shape {tuple(value.shape)}.")
         if not bool(torch.isfinite(value).all()):
             raise ValueError(f"{name} contains NaN or inf.")
-    X = regressors.double() - _col_mean(regressors.double())
-    Y = targets.double() - _col_mean(targets.double())
-    Z0 = _centred_standardised(tested.double())
-    Z1 = _centred_standardised(maintained.double())
+    X = regressors.double() - column_mean(regressors.double())
+    Y = targets.double() - column_mean(targets.double())
+    Z0 = standardised_columns(tested.double())
+    Z1 = standardised_columns(maintained.double())
     if Z1.shape[1] < X.shape[1]:
         raise ValueError(f"the maintained instrument has {Z1.shape[1]} non-constant columns for {X.shape[1]} "
                          "regressors: under-identified.")

@@ -41,6 +41,7 @@ import torch
 
 from c2l_rl.episodes import EpisodeTable
 from c2l_rl.stats.kernels import KernelFeatureMap
+from c2l_rl.stats.linalg import column_mean
 from c2l_rl.stats.linalg import ridge_solve as _ridge_solve
 from c2l_rl.validation import as_matrix
 
@@ -60,10 +61,6 @@ def _check_fit_inputs(x, y, z) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
         )
     return x, y, z
 
-
-def _col_mean(x: torch.Tensor) -> torch.Tensor:
-    """Column means of a tall matrix as one matrix-vector product (much faster than ``mean(0)``)."""
-    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
 
 
 def two_stage_least_squares(
@@ -175,7 +172,7 @@ class _IVRegressionBase:
         self._fit_bases(x, z)
         X, W = self._x_basis(x), self._z_basis(z)
         self._check_identified(X.shape[0], X.shape[1], W.shape[1])
-        self._y_mean = _col_mean(y)
+        self._y_mean = column_mean(y)
         yc = y - self._y_mean
         self.coef_, self.first_stage_, ww, fitted_gram, wx = _two_stage_from_moments(
             W, X, yc, self.ridge, self.second_stage_ridge
@@ -250,9 +247,9 @@ class LinearIVRegression(_IVRegressionBase):
         super().__init__(ridge=ridge)
 
     def _fit_bases(self, x, z):
-        self._x_mean, self._z_mean = _col_mean(x), _col_mean(z)
+        self._x_mean, self._z_mean = column_mean(x), column_mean(z)
         zc = z - self._z_mean
-        scale = _col_mean(zc * zc).sqrt()
+        scale = column_mean(zc * zc).sqrt()
         self._z_scale = torch.where(scale > 1e-12, scale, torch.ones_like(scale))
 
     def _fit_arrays(self, x, y, z) -> IVFitDesign:
@@ -454,8 +451,8 @@ class NonlinearIVRegression(_IVRegressionBase):
 
     @staticmethod
     def _standardiser(basis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean = _col_mean(basis)
-        std = _col_mean((basis - mean) ** 2).sqrt()
+        mean = column_mean(basis)
+        std = column_mean((basis - mean) ** 2).sqrt()
         return mean, torch.where(std > 1e-12, std, torch.ones_like(std))
 
     def _x_basis(self, x):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["ridge_solve"]
+__all__ = ["column_mean", "ridge_solve", "standardised_columns"]
 
 
 def ridge_solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
@@ -25,3 +25,16 @@ def ridge_solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Te
         return torch.cholesky_solve(rhs, torch.linalg.cholesky(reg))
     except RuntimeError:  # singular even with the ridge (e.g. ridge=0 and collinear columns)
         return torch.linalg.pinv(reg, hermitian=True) @ rhs
+
+
+def column_mean(x: torch.Tensor) -> torch.Tensor:
+    """Column means as one matrix-vector product (the same sums whatever the memory layout of ``x``)."""
+    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
+
+
+def standardised_columns(x: torch.Tensor) -> torch.Tensor:
+    """``x`` centred and scaled to unit variance per column; constant columns are dropped."""
+    x = x - column_mean(x)
+    scale = column_mean(x.pow(2)).sqrt()
+    keep = scale > 1e-12
+    return x[:, keep] / scale[keep]

@@ -44,6 +44,7 @@ import torch
 from scipy import stats as _sps
 
 from c2l_rl.stats.block_null import MIN_SPARE_BLOCKS, BlockWaldResult
+from c2l_rl.stats.linalg import column_mean, standardised_columns
 from c2l_rl.stats.linalg import ridge_solve as _ridge_solve
 
 __all__ = ["cue_j_test"]
@@ -52,17 +53,6 @@ _ITERATIONS = 200
 #: The minimum is rounded to this many significant digits: the optimiser's path depends on last-bit rounding
 #: (BLAS kernels differ with memory alignment), and the p-values of repeated runs must be identical.
 _DIGITS = 9
-
-
-def _col_mean(x: torch.Tensor) -> torch.Tensor:
-    return (x.new_ones(1, x.shape[0]) @ x)[0] / x.shape[0]
-
-
-def _standardised(x: torch.Tensor) -> torch.Tensor:
-    x = x - _col_mean(x)
-    scale = _col_mean(x.pow(2)).sqrt()
-    keep = scale > 1e-12
-    return x[:, keep] / scale[keep]
 
 
 def cue_j_test(
@@ -97,9 +87,9 @@ def cue_j_test(
             raise ValueError(f"{name} must be a [n, k] matrix with n = {n} rows; got shape {tuple(value.shape)}.")
         if not bool(torch.isfinite(value).all()):
             raise ValueError(f"{name} contains NaN or inf.")
-    X = regressors.double() - _col_mean(regressors.double())
-    Y = targets.double() - _col_mean(targets.double())
-    W = _standardised(instruments.double())
+    X = regressors.double() - column_mean(regressors.double())
+    Y = targets.double() - column_mean(targets.double())
+    W = standardised_columns(instruments.double())
     p, q = X.shape[1], W.shape[1]
     if q <= p:
         raise ValueError(f"cue_j_test needs more instrument columns than regressors; got {q} for {p}.")
@@ -116,7 +106,7 @@ def cue_j_test(
 
     def objective(b: torch.Tensor) -> torch.Tensor:
         h = W * (y - X @ b)
-        h_bar = _col_mean(h)
+        h_bar = column_mean(h)
         sums = h[members].sum(1) - width * h_bar
         cov = sums.T @ sums / (nb * width)
         cov = cov + 1e-12 * torch.diagonal(cov).mean() * torch.eye(q, dtype=cov.dtype)
