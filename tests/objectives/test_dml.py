@@ -237,6 +237,7 @@ def _bc_gain_error(data, gain) -> float:
     return linear_gain_error(actor, gain)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:The name target_actor_network_params")  # torchrl's BCLoss
 def test_dml_score_recovers_the_lqr_gain_with_less_error_than_bc():
     """Systems 0-3 (not chosen), 20 trajectories x 200 steps, 3-TCN Gaussian confounders, lag d - 1 = 2.

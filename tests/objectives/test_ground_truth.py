@@ -110,6 +110,7 @@ def errors_per_system():
     return {s: run_methods(s) for s in TESTED_SYSTEMS}
 
 
+@pytest.mark.slow
 def test_iv_methods_with_the_valid_lag_recover_the_lqr_gain_on_every_system(errors_per_system):
     ratios = {"C2L*": [], "C2L": []}
     for system, errors in errors_per_system.items():
@@ -124,6 +125,7 @@ def test_iv_methods_with_the_valid_lag_recover_the_lqr_gain_on_every_system(erro
         assert sum(values) / len(values) <= 0.5, ratios  # measured mean 0.39 (C2L*), 0.43 (C2L)
 
 
+@pytest.mark.slow
 def test_lag_one_baselines_keep_the_confounding_bias_on_every_system(errors_per_system):
     for system, errors in errors_per_system.items():
         for name in ("ResiduIL", "DoubIL"):  # s_{t-1} is not a valid instrument for d = 3

@@ -22,6 +22,7 @@ def _ar_series(n: int, dim: int, rho: float, g: torch.Generator) -> torch.Tensor
     return x
 
 
+@pytest.mark.slow
 def test_block_wald_holds_its_level_on_serially_dependent_moments_where_an_iid_wald_does_not():
     g = torch.Generator().manual_seed(0)
     p_block, p_iid = [], []

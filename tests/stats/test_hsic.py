@@ -232,6 +232,7 @@ def _null_p_values(method: str, n: int, reps: int, seed: int, **kwargs) -> np.nd
         ("permutation", 200, 600, 104, {"num_permutations": 200}),
     ],
 )
+@pytest.mark.slow
 def test_level_at_alpha_005(method, n, reps, seed, kwargs):
     # 600-1000 repetitions: the band [0.03, 0.07] is about +-2.5 standard errors of the rate
     p_values = _null_p_values(method, n, reps, seed=seed, **kwargs)

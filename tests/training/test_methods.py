@@ -45,6 +45,7 @@ def bc(linear_data):
     return actor
 
 
+@pytest.mark.slow
 def test_iv_methods_beat_bc_on_the_gain_and_lag_one_baselines_do_not(linear_data, bc):
     data, gain = linear_data
     errors = {"bc": linear_gain_error(bc, gain)}
