@@ -31,3 +31,9 @@ def test_use_your_own_data_example_runs(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "PolicyEvaluation(HalfCheetah-v5" in out.stdout
     assert (tmp_path / "c2l" / "halfcheetah-confounded-v0").exists()  # written to the given root, not ~/.minari
+    # only the library's own output: no torchrl INFO lines, no MuJoCo compiler warnings, no pybullet lines
+    for stray in ("[torchrl][INFO]", "settotalmass", "argv[0]", "pybullet build time"):
+        assert stray not in out.stdout + out.stderr, stray
+    again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600,
+                           cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]  # the example can be run twice (overwrite=True)

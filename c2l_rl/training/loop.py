@@ -10,7 +10,9 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
 import copy
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -39,6 +41,17 @@ def valid_steps(data: TensorDictBase, *mask_keys) -> TensorDictBase:
     return flat
 
 
+@contextlib.contextmanager
+def _torchrl_info_silenced():
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def make_buffer(data: TensorDictBase, batch_size: int, seed: int) -> TensorDictReplayBuffer:
     """A replay buffer holding ``data`` (flat) and sampling seeded batches of ``batch_size``."""
     generator = torch.Generator().manual_seed(seed)
@@ -48,7 +61,8 @@ def make_buffer(data: TensorDictBase, batch_size: int, seed: int) -> TensorDictR
         batch_size=min(batch_size, data.numel()),
         generator=generator,
     )
-    buffer.extend(data.reshape(-1))
+    with _torchrl_info_silenced():  # torchrl logs "Initialized LazyTensorStorage ..." at INFO on the first write
+        buffer.extend(data.reshape(-1))
     return buffer
 
 

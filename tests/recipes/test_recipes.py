@@ -155,6 +155,8 @@ def test_main_job_runs_from_the_command_line(tmp_path):
     report = (run_dir / "c2l.log").read_text()  # the console's report, with times, in Hydra's log file
     assert "[recipes.c2l][INFO] - == Demonstrations" in report and "== Stage II" in report
     assert "[recipes.c2l]" not in proc.stdout  # the console shows the messages alone
+    for stray in ("[torchrl][INFO]", "Warning", "argv[0]"):  # only the library's own output
+        assert stray not in proc.stdout + proc.stderr, stray
     # logger=csv (the default): torchrl's CSVLogger wrote the training curves and the evaluation.
     (experiment,) = [p for p in run_dir.iterdir() if p.is_dir() and p.name.startswith("c2l_rl_Linear_seed0")]
     curve = (experiment / "scalars" / "bc" / "loss_bc.csv").read_text().split()

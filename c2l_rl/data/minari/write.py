@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from c2l_rl.data.minari.episode import CARD_FORMAT, CARD_KEY, DATASET_ID, NATIVE_KEYS, ROOT_FLAGS, MinariEpisode
 from c2l_rl.data.minari.library import datasets_root, import_minari
 from c2l_rl.data.minari.tree import as_path, key_name, set_path
+from c2l_rl.envs.quiet import native_output_silenced
 from c2l_rl.episodes import segment_episodes
 
 if TYPE_CHECKING:
@@ -287,7 +288,7 @@ def to_minari(
                     f"A Minari dataset {dataset_id!r} exists in {get_dataset_path()}; pass overwrite=True to replace it."
                 )
             minari.delete_dataset(dataset_id)
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), native_output_silenced():  # Minari builds the env: MuJoCo's C warnings
             # Minari warns about every card field left empty (author, permalink, eval env, ...).
             warnings.filterwarnings("ignore", message=r".*is set to None", category=UserWarning)
             warnings.filterwarnings("ignore", message=r"env_spec is None", category=UserWarning)
