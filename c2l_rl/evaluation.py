@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
 
 from c2l_rl.aggregate import mean_std
 from c2l_rl.envs.batched import BatchedSimStateEnv, make_batched_env
@@ -201,6 +202,7 @@ def evaluate_policy(
     env_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
     reference: ExpertReference | None = None,
+    progress: bool = False,
 ) -> PolicyEvaluation:
     """Action error against the clean expert and normalised return of a policy.
 
@@ -218,6 +220,7 @@ def evaluate_policy(
         max_steps: episode length limit (default: the env's own).
         reference: the expert's rollouts from :func:`expert_reference` with the same arguments,
             shared between policies (the numbers are the same as without it); ``None`` makes them.
+        progress: show a tqdm bar of the policy's evaluation steps (the numbers do not change).
 
     Returns:
         a :class:`PolicyEvaluation`.
@@ -246,7 +249,8 @@ def evaluate_policy(
         reference.check_matches(env_name, episodes, seed, max_steps, confounding, env_kwargs)
     # also checks the policy's output
     mse_clean, traj_clean = _action_errors(policy, reference.clean_targets, reference.clean_runs)
-    policy_runs = _episodes(env_name, env_kwargs, policy, episodes, seed, max_steps)
+    policy_runs = _episodes(env_name, env_kwargs, policy, episodes, seed, max_steps,
+                            progress="evaluation" if progress else None)
     mse_conf = traj_conf = None
     if reference.confounded_runs is not None:
         mse_conf, traj_conf = _action_errors(policy, reference.confounded_targets, reference.confounded_runs)
@@ -270,7 +274,7 @@ EPISODE_BATCH = 10
 
 
 def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes: int, seed: int, max_steps: int,
-              *, confounding: dict | None = None) -> list[TensorDictBase]:
+              *, confounding: dict | None = None, progress: str | None = None) -> list[TensorDictBase]:
     """Episode ``i`` starts from the episode of an env seeded ``seed + i`` (``policy=None``: uniform random actions).
 
     Restorable gymnasium envs play up to :data:`EPISODE_BATCH` episodes at once (copy ``i`` seeded ``seed + i``,
@@ -279,14 +283,19 @@ def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes
     run one torch thread, so they do not depend on the thread count.
     """
     # building the envs draws from torch's generator: keep it as it was
-    with one_thread(), torch.random.fork_rng(devices=[]):
+    batches = -(-episodes // EPISODE_BATCH)
+    bar = tqdm(total=batches * max_steps, desc=progress, unit="step", disable=progress is None, leave=False,
+               mininterval=1.0)
+    with one_thread(), torch.random.fork_rng(devices=[]), bar:
         runs = []
         for lo in range(0, episodes, EPISODE_BATCH):
             count = min(EPISODE_BATCH, episodes - lo)
             base = make_batched_env(env_name, count, seed=seed + lo, **env_kwargs)
             if not isinstance(base, BatchedSimStateEnv):  # no batched engine for this env
                 base.close()
-                return _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding)
+                bar.reset(total=episodes * max_steps)
+                return _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding,
+                                            bar)
             base.seed_copies([seed + lo + i for i in range(count)])
             env = TransformedEnv(base, Compose(StepCounter(max_steps), RewardSum()))
             if confounding is not None:
@@ -295,7 +304,7 @@ def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes
                 torch.manual_seed(seed + lo)
                 with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                     batch = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True,
-                                        auto_cast_to_device=False)
+                                        auto_cast_to_device=False, callback=lambda *_: bar.update(1))
             finally:
                 env.close()
             for row in batch.unbind(0):  # each copy up to its first end (the rollout resets finished copies)
@@ -305,7 +314,8 @@ def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes
     return runs
 
 
-def _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding) -> list:
+def _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding, bar=None) -> list:
+    step_done = None if bar is None else (lambda *_: bar.update(1))
     if confounding is None:
         env = make_env(env_name, max_steps=max_steps, **env_kwargs)
         noise = None
@@ -321,7 +331,8 @@ def _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps
                     noise.set_seed(seed + i)
                 torch.manual_seed(seed + i)
                 with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-                    runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False))
+                    runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False,
+                                            callback=step_done))
     finally:
         env.close()
     return runs

@@ -143,7 +143,7 @@ def run(cfg: dict) -> dict:
                     lag=method_lag(method, given_lag), metadata=utils.json_safe({"config": cfg, "code": code}))
         result = evaluate_policy(actor, env_name, expert=expert, episodes=int(cfg["eval_episodes"]),
                                  seed=int(cfg["eval_seed"]), confounding=confounding, env_kwargs=env_kwargs,
-                                 max_steps=int(cfg["eval_max_steps"]))
+                                 max_steps=int(cfg["eval_max_steps"]), progress=cfg["progress"])
         metrics = result.as_dict()
         row = {"method": method, "lag": method_lag(method, given_lag)}
         row.update({key: metrics[key] for key in TABLE_METRICS if key in metrics})

@@ -164,3 +164,14 @@ def test_gym_episodes_are_batched_and_start_where_single_seeded_envs_start(monke
     alone = c2l_rl.evaluation._sequential_episodes("LunarLanderContinuous", {}, expert, 2, 7, 40, None)
     for run, one in zip(policy_runs, alone):  # same dynamics; the batched matmul differs in the last bits only
         torch.testing.assert_close(run["observation"], one["observation"], atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("env_name", ["Linear", "LunarLanderContinuous"])  # the sequential and the batched path
+def test_progress_bar_shows_the_evaluation_and_changes_nothing(capsys, env_name):
+    expert = load_expert(env_name)
+    kwargs = dict(expert=expert, episodes=2, seed=0, max_steps=20)
+    quiet = evaluate_policy(expert, env_name, **kwargs)
+    assert "evaluation" not in capsys.readouterr().err
+    shown = evaluate_policy(expert, env_name, progress=True, **kwargs)
+    assert "evaluation" in capsys.readouterr().err
+    assert shown.as_dict() == quiet.as_dict()
