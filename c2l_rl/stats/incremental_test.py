@@ -46,7 +46,7 @@ import math
 import torch
 
 from c2l_rl.stats.block_null import MIN_SPARE_BLOCKS, BlockWaldResult, block_wald_test
-from c2l_rl.stats.linalg import column_mean, standardised_columns
+from c2l_rl.stats.linalg import check_same_rows, column_mean, standardised_columns
 from c2l_rl.stats.linalg import ridge_solve as _ridge_solve
 
 __all__ = ["incremental_moment_test"]
@@ -92,13 +92,7 @@ def incremental_moment_test(
     Raises:
         ValueError: on mismatched rows, non-finite values, or an under-identified maintained instrument.
     """
-    n = regressors.shape[0]
-    for name, value in (("regressors", regressors), ("targets", targets), ("tested", tested),
-                        ("maintained", maintained)):
-        if value.ndim != 2 or value.shape[0] != n:
-            raise ValueError(f"{name} must be a [n, k] matrix with n = {n} rows; got shape {tuple(value.shape)}.")
-        if not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{name} contains NaN or inf.")
+    n = check_same_rows(regressors=regressors, targets=targets, tested=tested, maintained=maintained)
     X = regressors.double() - column_mean(regressors.double())
     Y = targets.double() - column_mean(targets.double())
     Z0 = standardised_columns(tested.double())

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["column_mean", "ridge_solve", "standardised_columns"]
+__all__ = ["check_same_rows", "column_mean", "ridge_solve", "standardised_columns"]
 
 
 def ridge_solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
@@ -38,3 +38,14 @@ def standardised_columns(x: torch.Tensor) -> torch.Tensor:
     scale = column_mean(x.pow(2)).sqrt()
     keep = scale > 1e-12
     return x[:, keep] / scale[keep]
+
+
+def check_same_rows(**matrices: torch.Tensor) -> int:
+    """The common row count of finite ``[n, k]`` matrices; a ``ValueError`` naming the first bad one."""
+    n = next(iter(matrices.values())).shape[0]
+    for name, value in matrices.items():
+        if value.ndim != 2 or value.shape[0] != n:
+            raise ValueError(f"{name} must be a [n, k] matrix with n = {n} rows; got shape {tuple(value.shape)}.")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name} contains NaN or inf.")
+    return n

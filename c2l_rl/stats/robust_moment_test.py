@@ -44,7 +44,7 @@ import torch
 from scipy import stats as _sps
 
 from c2l_rl.stats.block_null import MIN_SPARE_BLOCKS, BlockWaldResult
-from c2l_rl.stats.linalg import column_mean, standardised_columns
+from c2l_rl.stats.linalg import check_same_rows, column_mean, standardised_columns
 from c2l_rl.stats.linalg import ridge_solve as _ridge_solve
 
 __all__ = ["cue_j_test"]
@@ -81,12 +81,7 @@ def cue_j_test(
     Raises:
         ValueError: on mismatched rows, non-finite values or ``q <= p``.
     """
-    n = regressors.shape[0]
-    for name, value in (("regressors", regressors), ("targets", targets), ("instruments", instruments)):
-        if value.ndim != 2 or value.shape[0] != n:
-            raise ValueError(f"{name} must be a [n, k] matrix with n = {n} rows; got shape {tuple(value.shape)}.")
-        if not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{name} contains NaN or inf.")
+    n = check_same_rows(regressors=regressors, targets=targets, instruments=instruments)
     X = regressors.double() - column_mean(regressors.double())
     Y = targets.double() - column_mean(targets.double())
     W = standardised_columns(instruments.double())
