@@ -10,8 +10,8 @@ process, ``time.process_time``, so other jobs on the machine matter less):
   second at lags 1 and 2, for growing numbers of demonstrations (how the cost grows with the data), and
   whether the two paths gave the same draws (they must: same restores, same actions);
 * **evaluation**: the seeded episodes of :func:`c2l_rl.evaluate_policy` with the shipped expert, batched
-  (``c2l_rl.evaluation.EPISODE_BATCH`` episodes at once) against one episode after another: env steps per
-  CPU second.
+  (``c2l_rl.envs.seeded_episodes.EPISODE_BATCH`` episodes at once) against one episode after another: env steps
+  per CPU second; and the batches in ``--workers`` processes against one process (wall-clock steps per second).
 
 Run: ``nice -n 5 python -m benchmarks.bench_rollouts`` (rows appended to
 ``benchmarks/results/rollouts.jsonl``, the table written to ``benchmarks/results/rollouts.txt``) or
@@ -30,7 +30,7 @@ from torchrl.envs import SerialEnv
 
 from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv
 from c2l_rl.envs.rollout import RolloutEnvFactory
-from c2l_rl.evaluation import EPISODE_BATCH, _episodes, _sequential_episodes
+from c2l_rl.envs.seeded_episodes import EPISODE_BATCH, play_episodes, sequential_episodes
 from c2l_rl.provenance import BENCHMARK_CODE, code_version
 
 ENVS = ("LunarLanderContinuous", "HalfCheetahBullet", "AntBullet")
@@ -65,14 +65,28 @@ def evaluation_rates(env_name: str, episodes: int, steps: int) -> dict:
     """Env steps per CPU second of the batched and the sequential evaluation episodes."""
     expert = load_expert(env_name)
     rates = {}
-    for name, run in (("batched", _episodes), ("sequential", _sequential_episodes)):
+    for name, run in (("batched", play_episodes), ("sequential", sequential_episodes)):
         start = time.process_time()
-        runs = run(env_name, {}, expert, episodes, 0, steps) if name == "batched" else \
-            run(env_name, {}, expert, episodes, 0, steps, None)
+        runs = run(env_name, expert, episodes=episodes, seed=0, max_steps=steps)
         rates[name] = sum(r.shape[0] for r in runs) / (time.process_time() - start)
     return dict(kind="evaluation", env=env_name, episodes=episodes, steps=steps, episode_batch=EPISODE_BATCH,
                 batched=rates["batched"], sequential=rates["sequential"],
                 ratio=rates["batched"] / rates["sequential"])
+
+
+def parallel_evaluation_rates(env_name: str, episodes: int, steps: int, workers: int) -> dict:
+    """Env steps per wall-clock second of the batched evaluation episodes in ``workers`` processes against one
+    (wall time: the workers' CPU is not this process's), and whether both played the same episodes."""
+    expert = load_expert(env_name)
+    rates, runs = {}, {}
+    for count in (1, workers):
+        start = time.perf_counter()
+        runs[count] = play_episodes(env_name, expert, episodes=episodes, seed=0, max_steps=steps, workers=count)
+        rates[count] = sum(r.shape[0] for r in runs[count]) / (time.perf_counter() - start)
+    same = all(torch.allclose(a["observation"], b["observation"], atol=1e-3, rtol=0)
+               for a, b in zip(runs[1], runs[workers]))
+    return dict(kind="evaluation_workers", env=env_name, episodes=episodes, steps=steps, workers=workers,
+                one=rates[1], parallel=rates[workers], ratio=rates[workers] / rates[1], same_episodes=same)
 
 
 def table(rows: list[dict]) -> str:
@@ -90,6 +104,14 @@ def table(rows: list[dict]) -> str:
         if r["kind"] == "evaluation":
             lines.append(f"{r['env']:24s} {r['episodes']:>8d} {r['steps']:>5d} {r['batched']:>8.0f} "
                          f"{r['sequential']:>10.0f} {r['ratio']:>6.2f}")
+    parallel = [r for r in rows if r["kind"] == "evaluation_workers"]
+    if parallel:
+        lines += ["", "evaluation in worker processes: env steps per wall-clock second; ratio = workers / one process",
+                  f"{'env':24s} {'episodes':>8s} {'steps':>5s} {'workers':>7s} {'one':>6s} {'workers':>7s} "
+                  f"{'ratio':>6s} same episodes"]
+        for r in parallel:
+            lines.append(f"{r['env']:24s} {r['episodes']:>8d} {r['steps']:>5d} {r['workers']:>7d} {r['one']:>6.0f} "
+                         f"{r['parallel']:>7.0f} {r['ratio']:>6.2f} {r['same_episodes']}")
     return "\n".join(lines)
 
 
@@ -102,6 +124,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--batch", type=int, default=32, help="copies per rollout env")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--eval-steps", type=int, default=300)
+    parser.add_argument("--workers", type=int, default=2,
+                        help="worker processes of the parallel evaluation (its row: 2 x --episodes episodes)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -113,6 +137,10 @@ def main(argv=None) -> list[dict]:
                 print(table(rows[-1:]).splitlines()[2], flush=True)
         rows.append(evaluation_rates(env_name, args.episodes, args.eval_steps))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
+        if args.workers > 1:
+            rows.append(parallel_evaluation_rates(env_name, args.workers * args.episodes, args.eval_steps,
+                                                  args.workers))
+            print(table(rows[-1:]).splitlines()[-1], flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "rollouts.jsonl", "a") as f:
         for row in rows:

@@ -19,21 +19,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
+from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm import tqdm
 
 from c2l_rl.aggregate import mean_std
-from c2l_rl.envs.batched import BatchedSimStateEnv, make_batched_env
-from c2l_rl.envs.confounded import make_confounded_env
-from c2l_rl.envs.registry import env_info, make_env
-from c2l_rl.envs.threads import one_thread
+from c2l_rl.envs.registry import env_info
+from c2l_rl.envs.seeded_episodes import play_episodes
 from c2l_rl.experts import expert_record, load_expert
-from c2l_rl.transforms.confounding import ConfoundingNoise
 from c2l_rl.validation import check_int, check_seed
 
 __all__ = ["ExpertReference", "PolicyEvaluation", "evaluate_policy", "expert_reference"]
@@ -152,10 +148,12 @@ def expert_reference(
     confounding: Mapping[str, Any] | None = None,
     env_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
+    workers: int = 1,
 ) -> ExpertReference:
     """The expert's rollouts and return references of an evaluation, to share between policies.
 
-    The arguments are those of :func:`evaluate_policy`; pass the result as its ``reference=``.
+    The arguments are those of :func:`evaluate_policy` (``workers`` plays the expert's episodes); pass the result
+    as its ``reference=``.
 
     Examples:
         >>> from c2l_rl import evaluate_policy, expert_reference, load_expert
@@ -170,12 +168,13 @@ def expert_reference(
         expert = load_expert(env_name, **(kwargs if env_name == "Linear" else {}))
     episodes, seed, max_steps, env_kwargs = _check_setting(expert, "expert", env_name, episodes, seed, max_steps,
                                                            env_kwargs)
-    clean_runs = _episodes(env_name, env_kwargs, expert, episodes, seed, max_steps)
+    play = partial(play_episodes, env_name, episodes=episodes, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs,
+                   workers=workers)
+    clean_runs = play(expert)
     J_expert, J_random, source = _references(env_name, env_kwargs, max_steps, clean_runs, episodes, seed)
     confounded_runs = confounded_targets = None
     if confounding is not None:
-        confounded_runs = _episodes(env_name, env_kwargs, expert, episodes, seed, max_steps,
-                                    confounding=dict(confounding))
+        confounded_runs = play(expert, confounding=dict(confounding))
         confounded_targets = tuple(_act(expert, run) for run in confounded_runs)
     return ExpertReference(
         env_name=env_name, episodes=episodes, seed=seed, max_steps=max_steps,
@@ -199,6 +198,7 @@ def evaluate_policy(
     max_steps: int | None = None,
     reference: ExpertReference | None = None,
     progress: bool = False,
+    workers: int = 1,
 ) -> PolicyEvaluation:
     """Action error against the clean expert and normalised return of a policy.
 
@@ -217,6 +217,8 @@ def evaluate_policy(
         reference: the expert's rollouts from :func:`expert_reference` with the same arguments,
             shared between policies (the numbers are the same as without it); ``None`` makes them.
         progress: show a tqdm bar of the policy's evaluation steps (the numbers do not change).
+        workers: batches of episodes played at once, one process each
+            (:func:`c2l_rl.envs.seeded_episodes.play_episodes`): the same episodes on more cores.
 
     Returns:
         a :class:`PolicyEvaluation`.
@@ -237,7 +239,7 @@ def evaluate_policy(
                                                            env_kwargs)
     if reference is None:
         reference = expert_reference(env_name, expert=expert, episodes=episodes, seed=seed, confounding=confounding,
-                                     env_kwargs=env_kwargs, max_steps=max_steps)
+                                     env_kwargs=env_kwargs, max_steps=max_steps, workers=workers)
     elif not isinstance(reference, ExpertReference):
         raise ValueError(f"reference must be an ExpertReference (c2l_rl.expert_reference), got "
                          f"{type(reference).__name__}.")
@@ -245,8 +247,8 @@ def evaluate_policy(
         reference.check_matches(env_name, episodes, seed, max_steps, confounding, env_kwargs)
     # also checks the policy's output
     mse_clean, traj_clean = _action_errors(policy, reference.clean_targets, reference.clean_runs)
-    policy_runs = _episodes(env_name, env_kwargs, policy, episodes, seed, max_steps,
-                            progress="evaluation" if progress else None)
+    policy_runs = play_episodes(env_name, policy, episodes=episodes, seed=seed, max_steps=max_steps,
+                                env_kwargs=env_kwargs, workers=workers, progress="evaluation" if progress else None)
     mse_conf = traj_conf = None
     if reference.confounded_runs is not None:
         mse_conf, traj_conf = _action_errors(policy, reference.confounded_targets, reference.confounded_runs)
@@ -262,76 +264,6 @@ def evaluate_policy(
         J=J, J_std=J_std, J_expert=J_expert, J_random=J_random, J_normalized=J_normalized,
         reference=reference.source,
     )
-
-
-#: Episodes stepped together in one batched env (``BatchedSimStateEnv``): beyond ~16 copies the throughput
-#: is flat while each Bullet copy holds ~30 MB.
-EPISODE_BATCH = 10
-
-
-def _episodes(env_name: str, env_kwargs: dict, policy: Callable | None, episodes: int, seed: int, max_steps: int,
-              *, confounding: dict | None = None, progress: str | None = None) -> list[TensorDictBase]:
-    """Episode ``i`` starts from the episode of an env seeded ``seed + i`` (``policy=None``: uniform random actions).
-
-    Restorable gymnasium envs play up to :data:`EPISODE_BATCH` episodes at once (copy ``i`` seeded ``seed + i``,
-    one batched policy call per step; the confounders of a batch come from one stream seeded by its first
-    episode's seed); other envs play them one after the other (confounders seeded ``seed + i``). The episodes
-    run one torch thread, so they do not depend on the thread count.
-    """
-    # building the envs draws from torch's generator: keep it as it was
-    batches = -(-episodes // EPISODE_BATCH)
-    bar = tqdm(total=batches * max_steps, desc=progress, unit="step", disable=progress is None, leave=False,
-               mininterval=1.0)
-    with one_thread(), torch.random.fork_rng(devices=[]), bar:
-        runs = []
-        for lo in range(0, episodes, EPISODE_BATCH):
-            count = min(EPISODE_BATCH, episodes - lo)
-            base = make_batched_env(env_name, count, seed=seed + lo, **env_kwargs)
-            if not isinstance(base, BatchedSimStateEnv):  # no batched engine for this env
-                base.close()
-                bar.reset(total=episodes * max_steps)
-                return _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding,
-                                            bar)
-            base.seed_copies([seed + lo + i for i in range(count)])
-            env = TransformedEnv(base, Compose(StepCounter(max_steps), RewardSum()))
-            if confounding is not None:
-                env = TransformedEnv(env, ConfoundingNoise(**confounding, seed=seed + lo), auto_unwrap=False)
-            try:
-                torch.manual_seed(seed + lo)
-                with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                    batch = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True,
-                                        auto_cast_to_device=False, callback=lambda *_: bar.update(1))
-            finally:
-                env.close()
-            for row in batch.unbind(0):  # each copy up to its first end (the rollout resets finished copies)
-                done = row["next", "done"].reshape(row.shape[0], -1).any(-1)
-                end = int(done.nonzero()[0, 0]) + 1 if bool(done.any()) else row.shape[0]
-                runs.append(row[:end])
-    return runs
-
-
-def _sequential_episodes(env_name, env_kwargs, policy, episodes, seed, max_steps, confounding, bar=None) -> list:
-    step_done = None if bar is None else (lambda *_: bar.update(1))
-    if confounding is None:
-        env = make_env(env_name, max_steps=max_steps, **env_kwargs)
-        noise = None
-    else:
-        env = make_confounded_env(env_name, seed=seed, max_steps=max_steps, env_kwargs=env_kwargs, **confounding)
-        noise = env.transform
-    runs = []
-    try:
-        with torch.random.fork_rng(devices=[]):
-            for i in range(episodes):
-                env.set_seed(seed + i)
-                if noise is not None:
-                    noise.set_seed(seed + i)
-                torch.manual_seed(seed + i)
-                with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-                    runs.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=False,
-                                            callback=step_done))
-    finally:
-        env.close()
-    return runs
 
 
 #: The entries of a run that the action errors read (a history policy needs the episode structure).
@@ -399,6 +331,7 @@ def _references(env_name, env_kwargs, max_steps, expert_runs, episodes, seed) ->
             if rec_steps in (None, max_steps):
                 return float(record["J_expert"]["mean"]), float(record["J_random"]["mean"]), "expert record"
     J_expert = sum(float(run["next", "reward"].sum()) for run in expert_runs) / len(expert_runs)
-    random_runs = _episodes(env_name, env_kwargs, None, episodes, seed, max_steps)
+    random_runs = play_episodes(env_name, None, episodes=episodes, seed=seed, max_steps=max_steps,
+                                env_kwargs=env_kwargs)
     J_random = sum(float(run["next", "reward"].sum()) for run in random_runs) / len(random_runs)
     return J_expert, J_random, "measured"

@@ -26,6 +26,7 @@ from hydra.core.hydra_config import HydraConfig
 
 from c2l_rl import (
     evaluate_policy,
+    expert_reference,
     format_summary,
     lag_strength,
     load_expert,
@@ -112,6 +113,9 @@ def run(cfg: dict) -> dict:
     # 3. Stage II: every requested method, then the evaluation against the clean expert.
     expert = load_expert(env_name, **env_kwargs)
     expert_gain = expert.module.gain if env_name == "Linear" else None
+    evaluation = dict(episodes=int(cfg["eval_episodes"]), seed=int(cfg["eval_seed"]), confounding=job_confounding,
+                      env_kwargs=env_kwargs, max_steps=int(cfg["eval_max_steps"]), workers=int(cfg["eval_workers"]))
+    reference = expert_reference(env_name, expert=expert, **evaluation)  # the expert's rollouts, shared by the methods
     rows, bc_policy = [], None
     for method in cfg["methods"]:
         given_lag = true_lag(cfg["duration"]) if lag_source(method) == "true" else lag
@@ -126,9 +130,8 @@ def run(cfg: dict) -> dict:
             bc_policy = actor
         save_policy(actor, log_dir / "policies" / f"{method}.pt", method=method, env_name=env_name,
                     lag=method_lag(method, given_lag), metadata=json_safe({"config": cfg, "code": code}))
-        result = evaluate_policy(actor, env_name, expert=expert, episodes=int(cfg["eval_episodes"]),
-                                 seed=int(cfg["eval_seed"]), confounding=job_confounding, env_kwargs=env_kwargs,
-                                 max_steps=int(cfg["eval_max_steps"]), progress=cfg["progress"])
+        result = evaluate_policy(actor, env_name, expert=expert, reference=reference, progress=cfg["progress"],
+                                 **evaluation)
         metrics = result.as_dict()
         row = {"method": method, "lag": method_lag(method, given_lag)}
         row.update({key: metrics[key] for key in TABLE_METRICS if key in metrics})

@@ -10,6 +10,8 @@ from torch import nn
 
 import c2l_rl.evaluation
 from c2l_rl import evaluate_policy, load_expert, make_env
+from c2l_rl.envs import seeded_episodes
+from c2l_rl.envs.seeded_episodes import play_episodes, sequential_episodes
 from c2l_rl.evaluation import PolicyEvaluation
 
 CONFOUNDING = dict(duration=3, distribution="laplace", scale=0.3)
@@ -150,9 +152,9 @@ def test_a_reference_for_another_setting_is_refused():
 def test_gym_episodes_are_batched_and_start_where_single_seeded_envs_start(monkeypatch):
     """Episode i of a batched evaluation starts from the episode of make_env(seed=seed + i) and ends at its
     own first done (the batched rollout resets finished copies and goes on: those steps are cut)."""
-    monkeypatch.setattr(c2l_rl.evaluation, "EPISODE_BATCH", 2)  # 3 episodes: a batch of 2, then 1
-    runs = c2l_rl.evaluation._episodes("LunarLanderContinuous", {}, None, 3, 7, 300)  # random actions: they crash
-    single = c2l_rl.evaluation._sequential_episodes("LunarLanderContinuous", {}, None, 3, 7, 300, None)
+    monkeypatch.setattr(seeded_episodes, "EPISODE_BATCH", 2)  # 3 episodes: a batch of 2, then 1
+    runs = play_episodes("LunarLanderContinuous", None, episodes=3, seed=7, max_steps=300)  # random: they crash
+    single = sequential_episodes("LunarLanderContinuous", None, episodes=3, seed=7, max_steps=300)
     assert len(runs) == 3
     for run, alone in zip(runs, single):
         assert torch.equal(run["observation"][0], alone["observation"][0])
@@ -160,10 +162,28 @@ def test_gym_episodes_are_batched_and_start_where_single_seeded_envs_start(monke
         assert bool(done[-1]) and not bool(done[:-1].any())
         assert run["step_count"][0].item() == 0 and run.shape[0] < 300
     expert = load_expert("LunarLanderContinuous")
-    policy_runs = c2l_rl.evaluation._episodes("LunarLanderContinuous", {}, expert, 2, 7, 40)
-    alone = c2l_rl.evaluation._sequential_episodes("LunarLanderContinuous", {}, expert, 2, 7, 40, None)
+    policy_runs = play_episodes("LunarLanderContinuous", expert, episodes=2, seed=7, max_steps=40)
+    alone = sequential_episodes("LunarLanderContinuous", expert, episodes=2, seed=7, max_steps=40)
     for run, one in zip(policy_runs, alone):  # same dynamics; the batched matmul differs in the last bits only
         torch.testing.assert_close(run["observation"], one["observation"], atol=1e-3, rtol=0)
+
+
+def test_worker_processes_play_the_same_episodes_as_one_process(monkeypatch):
+    """workers=2 plays batches of clean episodes in a ParallelEnv: the same seeded episodes, cut at their own ends,
+    in episode order; a last batch of another size runs in a round of its own. Confounded episodes stay in this
+    process (ConfoundingNoise lives on the outer env), so they are the same too."""
+    monkeypatch.setattr(seeded_episodes, "EPISODE_BATCH", 2)  # 5 episodes: a round of 2 + 2 in two workers, then 1
+    expert = load_expert("LunarLanderContinuous")
+    for confounding in (None, CONFOUNDING):
+        kwargs = dict(episodes=5, seed=3, max_steps=60, confounding=confounding)
+        here = play_episodes("LunarLanderContinuous", expert, **kwargs)
+        there = play_episodes("LunarLanderContinuous", expert, workers=2, **kwargs)
+        assert [r.shape for r in there] == [r.shape for r in here]
+        for a, b in zip(here, there):
+            torch.testing.assert_close(a["observation"], b["observation"], atol=1e-3, rtol=0)
+            torch.testing.assert_close(a["action"], b["action"], atol=1e-3, rtol=0)
+    with pytest.raises(ValueError, match="workers"):
+        play_episodes("LunarLanderContinuous", expert, episodes=1, seed=0, workers=0)
 
 
 @pytest.mark.parametrize("env_name", ["Linear", "LunarLanderContinuous"])  # the sequential and the batched path

@@ -44,8 +44,8 @@ STAGE2_SECTIONS = tuple(Stage2Config.sections())
 #: Stage I's options (recipes/config/stage1.yaml).
 STAGE1_KEYS = ("max_lag", "alpha", "instrument", "regression")
 #: Config keys that only change how a sweep runs, never its numbers (excluded from settings hashes).
-EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "device", "compile", "profile_name", "tag",
-                  "allow_dirty", "seeds")
+EXECUTION_KEYS = ("results_root", "data_root", "progress", "threads", "device", "compile", "eval_workers",
+                  "profile_name", "tag", "allow_dirty", "seeds")
 
 
 def resolve_job_config(cfg) -> dict:

@@ -151,19 +151,19 @@ def bc_policy(cfg: dict, data, dataset_path: Path, seed: int):
 
 @functools.lru_cache(maxsize=32)
 def shared_expert_reference(env: str, env_kwargs_json: str, episodes: int, seed: int, max_steps: int,
-                            confounding_json: str, cache_path: str | None = None):
+                            confounding_json: str, cache_path: str | None = None, workers: int = 1):
     """The expert's evaluation rollouts of a cell, made once for all the methods that share them.
 
     Every method of one (env, setting, N, seed) is evaluated on the same seeded episodes
     (:func:`~c2l_rl.experiments.cells.evaluation_seed`), and the expert's side of ``evaluate_policy`` does not depend on
     the policy, so it is rolled out once per process and, with ``cache_path``, saved there for the other
-    methods' jobs (two of an evaluation's four rollouts).
+    methods' jobs (two of an evaluation's four rollouts). ``workers``: processes of its clean episodes.
     """
     env_kwargs, confounding = json.loads(env_kwargs_json), json.loads(confounding_json)
 
     def compute():
         return expert_reference(env, expert=load_expert(env, **env_kwargs), episodes=episodes, seed=seed,
-                                confounding=confounding, env_kwargs=env_kwargs, max_steps=max_steps)
+                                confounding=confounding, env_kwargs=env_kwargs, max_steps=max_steps, workers=workers)
 
     if cache_path is None:
         return compute()
@@ -238,17 +238,18 @@ def evaluate_cell(cfg: dict, row: dict, actor, data, dataset_path: Path) -> dict
                                       int(cfg["num_trajectories"]), seed)
     row["eval_seed"] = eval_seed
     start = time.perf_counter()
+    workers = int(cfg.get("eval_workers", 1))
     confounding_json = json.dumps(dict(spec.confounding) if spec.confounding else None, sort_keys=True)
     options = {"episodes": int(cfg["eval_episodes"]), "eval_seed": eval_seed, "max_steps": int(cfg["max_steps"]),
                "confounding": confounding_json, "expert": cells.expert_fingerprint(cfg["env"], cfg["env_kwargs"])}
     cache = datasets.derived_path(dataset_path, f"expert_reference_N{data.shape[0]}_seed{seed}.pt", options)
     reference = shared_expert_reference(cfg["env"], json.dumps(dict(cfg["env_kwargs"]), sort_keys=True),
                                         int(cfg["eval_episodes"]), eval_seed, int(cfg["max_steps"]),
-                                        confounding_json, str(cache))
+                                        confounding_json, str(cache), workers)
     try:
         result = evaluate_policy(actor, cfg["env"], expert=expert, episodes=int(cfg["eval_episodes"]),
                                  seed=eval_seed, confounding=spec.confounding, env_kwargs=cfg["env_kwargs"],
-                                 max_steps=int(cfg["max_steps"]), reference=reference)
+                                 max_steps=int(cfg["max_steps"]), reference=reference, workers=workers)
     except ValueError as err:  # e.g. the Linear env refusing a non-finite action of a blown-up policy
         if "non-finite" not in str(err):
             raise
