@@ -229,8 +229,40 @@ def game_table(rows) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+def _at_fraction(row: dict, fraction: float) -> float:
+    """The held-out violation at the first evaluation at or after ``fraction`` of the row's steps."""
+    last = row["steps"][-1]
+    index = next(i for i, step in enumerate(row["steps"]) if step >= fraction * last)
+    return row["violation"][index]
+
+
+def curve_table(rows) -> str:
+    """Markdown (diagnosis 2d, steps to convergence): each variant's held-out violation curve at a quarter, half,
+    three quarters and all of its steps, in units of its BC warm start's violation, and its lowest point."""
+    lines = ["Held-out moment violation along training (2d: steps to convergence), in units of the BC warm start's",
+             "violation (1 = BC's; below 1 = the game improved on BC), at 25 / 50 / 75 / 100% of the variant's",
+             "steps; `lowest` = the curve's minimum (same units) and its step. Label-free; diagnosis only.", ""]
+    fractions = (0.25, 0.5, 0.75, 1.0)
+    for env in sorted({r["env"] for r in rows}):
+        lines += [f"**{env}**", "", "| method | cell | variant | 25% | 50% | 75% | 100% | lowest (step) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        env_rows = [r for r in rows if r["env"] == env]
+        order = list(VARIANTS)
+        env_rows.sort(key=lambda r: (list(METHOD_LAGS).index(r["method"]), r["num_trajectories"], r["seed"],
+                                     order.index(r["variant"]) if r["variant"] in order else len(order)))
+        for row in env_rows:
+            scale = row["violation_bc"] if row["violation_bc"] > 0 else 1.0
+            points = " | ".join(f"{_at_fraction(row, f) / scale:.2f}" for f in fractions)
+            low = min(range(len(row["violation"])), key=row["violation"].__getitem__)
+            lines.append(f"| {row['method']} | {row['setting']} N={row['num_trajectories']} seed {row['seed']} | "
+                         f"{row['variant']} | {points} | {row['violation'][low] / scale:.2f} ({row['steps'][low]}) |")
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
 #: The generated blocks of stage2_diagnosis.md / RESULTS.md (``tests/test_results_md.py`` checks them).
-RESULTS_MD_BLOCKS = {"held-out moment violation per game variant": game_table}
+RESULTS_MD_BLOCKS = {"held-out moment violation per game variant": game_table,
+                     "held-out violation curves per game variant": curve_table}
 
 
 def read_rows(path: Path = RESULTS) -> list[dict]:

@@ -13,6 +13,7 @@ Examples:
 """
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any
@@ -32,6 +33,10 @@ from c2l_rl.transforms.confounding import ConfoundingNoise
 from c2l_rl.validation import check_int, check_seed
 
 __all__ = ["EPISODE_BATCH", "play_episodes", "sequential_episodes"]
+
+# Workers are forked where the platform can: a spawned worker imports torch and the package again (about 10 s
+# per evaluation on a 2-core machine, against about 1 s to fork); they build their envs after the fork.
+_START_METHOD = "fork" if "fork" in multiprocessing.get_all_start_methods() else None
 
 #: Episodes stepped together in one batched env (``BatchedSimStateEnv``): beyond ~16 copies the throughput
 #: is flat while each Bullet copy holds ~30 MB.
@@ -144,7 +149,8 @@ def play_episodes(
             for batches in rounds:
                 makers = [partial(_batch_env, env_name, env_kwargs, count, seed + lo, max_steps, confounding)
                           for lo, count in batches]
-                env = makers[0]() if len(makers) == 1 else ParallelEnv(len(makers), makers)
+                env = makers[0]() if len(makers) == 1 else ParallelEnv(len(makers), makers,
+                                                                       mp_start_method=_START_METHOD)
                 try:
                     torch.manual_seed(seed + batches[0][0])
                     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
