@@ -223,9 +223,13 @@ def game_table(rows) -> str:
                                 f"{any_row['violation_valid_bc']:.4f}; expert {any_row['expert_bc']:.3f}")
             lines.append("| BC warm start | " + " | ".join(bc_cells) + " |")
         chosen = choose_variant(env_rows)
+        groups = [r for r in env_rows if r["variant"] == chosen]
+        above = sum(r["violation"][-1] > r["violation_bc"] for r in groups)
+        verdict = (f"it ends above its BC warm start in {above} of {len(groups)} (method, cell) groups"
+                   + (": the game does not converge under any candidate." if 2 * above > len(groups) else "."))
         lines += ["", f"Rule (`choose_variant` over {len(cells)} cells × {len(METHOD_LAGS)} methods): "
-                      f"**{chosen}** (`{VARIANTS[chosen] or 'the env group as it is'}`). Rows: `{env_rows[0]['code']}`.",
-                  ""]
+                      f"**{chosen}** (`{VARIANTS[chosen] or 'the env group as it is'}`); {verdict} "
+                      f"Rows: `{env_rows[0]['code']}`.", ""]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -6,7 +6,8 @@ from ``benchmarks/results/stage1_gym.jsonl``, each ``bench_linear_systems`` bloc
 ``benchmarks/results/linear_systems.jsonl``, each ``bench_instrument_strength`` block from
 ``benchmarks/results/instrument_strength.jsonl``, each ``bench_resampling_spread`` block from
 ``benchmarks/results/resampling_spread.jsonl`` and each ``bench_stage2_regime`` block from
-``benchmarks/results/stage2_regime.jsonl`` and each ``bench_training`` block from
+``benchmarks/results/stage2_regime.jsonl`` (those of ``bench_stage2_game`` in ``stage2_diagnosis.md``, from
+``benchmarks/results/stage2_game.jsonl``) and each ``bench_training`` block from
 ``benchmarks/results/training.jsonl``; each is compared character for character, so a number in a generated
 table cannot drift from the rows it came from.
 
@@ -23,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks import (bench_instrument_strength, bench_linear_systems, bench_resampling_spread, bench_stage1,
-                        bench_stage2_regime, bench_training)
+                        bench_stage2_game, bench_stage2_regime, bench_training)
 from c2l_rl._markdown import read_block
 from c2l_rl.experiments.results import blocks
 
@@ -82,13 +83,14 @@ def test_splice_block_replaces_only_the_block(tmp_path):
         blocks.splice_block(path, name, "x")
 
 
-def test_stage2_diagnosis_block_matches_its_rows():
-    source = bench_stage2_regime.BLOCK_SOURCE
-    for name, build in bench_stage2_regime.RESULTS_MD_BLOCKS.items():
-        path = ROOT / "benchmarks" / "results" / "stage2_diagnosis.md"
-        assert read_block(path, name, source=source) == build(bench_stage2_regime.read_rows()), (
-            f"{path.name} block {name!r} is stale: run python -m benchmarks.bench_stage2_regime report "
-            "--results-md RESULTS.md benchmarks/results/stage2_diagnosis.md")
+@pytest.mark.parametrize("bench", [bench_stage2_regime, bench_stage2_game])
+def test_stage2_diagnosis_blocks_match_their_rows(bench):
+    """Every block of the Stage II diagnosis's benchmarks in stage2_diagnosis.md is what its report makes."""
+    path = ROOT / "benchmarks" / "results" / "stage2_diagnosis.md"
+    for name, build in bench.RESULTS_MD_BLOCKS.items():
+        assert read_block(path, name, source=bench.BLOCK_SOURCE) == build(bench.read_rows()), (
+            f"{path.name} block {name!r} is stale: run python -m benchmarks.{bench.BLOCK_SOURCE} report "
+            "--results-md benchmarks/results/stage2_diagnosis.md")
 
 
 def test_every_block_of_results_md_is_checked():

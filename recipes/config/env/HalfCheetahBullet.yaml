@@ -16,7 +16,9 @@ train:
                         # benchmarks/results/stage2_diagnosis.md); it was 5e-3, which capped BC on clean data
 minimax:
   lr: 1.0e-3           # the held-out-violation choice (c2l_rl.training.config.MinimaxConfig)
-  weight_decay: 5.0e-3  # the game's players keep the former regularisation until the game's own diagnosis
+  weight_decay: 1.0e-4  # both players; the held-out moment-violation choice on calibration data (issue 27, 2a:
+                        # benchmarks/bench_stage2_game.py, benchmarks/results/stage2_diagnosis.md); 5e-3 made the
+                        # game end worse than its BC start
   discriminator_penalty: 1.0e-3
 resampling:
   batch_size: 32      # pybullet envs in the rollout SerialEnv: each holds its own physics server (~20 MB) and
