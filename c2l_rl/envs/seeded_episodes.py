@@ -150,7 +150,7 @@ def play_episodes(
                 makers = [partial(_batch_env, env_name, env_kwargs, count, seed + lo, max_steps, confounding)
                           for lo, count in batches]
                 env = makers[0]() if len(makers) == 1 else ParallelEnv(len(makers), makers,
-                                                                       mp_start_method=_START_METHOD)
+                                                                       mp_start_method=_START_METHOD, use_buffers=False)
                 try:
                     torch.manual_seed(seed + batches[0][0])
                     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
