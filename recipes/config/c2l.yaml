@@ -25,7 +25,7 @@ eval_max_steps: ${max_steps}
 threads: 1
 device: cpu              # where the networks train (cuda, cuda:1, mps); rollouts and evaluation stay on the CPU
 compile: false           # torch.compile the training losses (the first steps pay the compilation)
-eval_workers: 1          # processes playing the evaluation's clean episodes at once (same episodes; pays on more than 2 cores)
+eval_workers: 1          # processes playing the evaluation's clean episodes at once (same episodes; 2 on 2 cores: 1.2x, rollouts.txt)
 progress: true
 
 hydra:

@@ -41,7 +41,7 @@ allow_dirty: false        # true: count rows computed from uncommitted code as f
 threads: 1
 device: cpu              # where the networks train (cuda, cuda:1, mps); rollouts and evaluation stay on the CPU
 compile: false           # torch.compile the training losses (the first steps pay the compilation)
-eval_workers: 1          # processes playing the evaluation's clean episodes at once (same episodes; pays on more than 2 cores)
+eval_workers: 1          # processes playing the evaluation's clean episodes at once (same episodes; 2 on 2 cores: 1.2x, rollouts.txt)
 progress: false
 
 hydra:
