@@ -11,7 +11,8 @@ process, ``time.process_time``, so other jobs on the machine matter less):
   whether the two paths gave the same draws (they must: same restores, same actions);
 * **evaluation**: the seeded episodes of :func:`c2l_rl.evaluate_policy` with the shipped expert, batched
   (``c2l_rl.envs.seeded_episodes.EPISODE_BATCH`` episodes at once) against one episode after another: env steps
-  per CPU second; and the batches in ``--workers`` processes against one process (wall-clock steps per second).
+  per CPU second; the policy's share of that CPU time (the most that evaluating K policies in one batched pass
+  could save); and the batches in ``--workers`` processes against one process (wall-clock steps per second).
 
 Run: ``nice -n 5 python -m benchmarks.bench_rollouts`` (rows appended to
 ``benchmarks/results/rollouts.jsonl``, the table written to ``benchmarks/results/rollouts.txt``) or
@@ -27,6 +28,7 @@ from functools import partial
 from pathlib import Path
 
 import torch
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import SerialEnv
 
 from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv
@@ -75,6 +77,32 @@ def evaluation_rates(env_name: str, episodes: int, steps: int) -> dict:
                 ratio=rates["batched"] / rates["sequential"])
 
 
+class _TimedPolicy(TensorDictModuleBase):
+    """A policy that adds the CPU seconds of its own calls to ``seconds`` (the rest of an episode is the env's)."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy, self.seconds = policy, 0.0
+        self.in_keys, self.out_keys = policy.in_keys, policy.out_keys
+
+    def forward(self, td):
+        start = time.process_time()
+        out = self.policy(td)
+        self.seconds += time.process_time() - start
+        return out
+
+
+def policy_share(env_name: str, episodes: int, steps: int) -> dict:
+    """The share of the batched evaluation's CPU time spent in the policy's calls: what evaluating K policies in one
+    batched pass could save at most (the env steps stay K times as many)."""
+    policy = _TimedPolicy(load_expert(env_name))
+    start = time.process_time()
+    play_episodes(env_name, policy, episodes=episodes, seed=0, max_steps=steps)
+    total = time.process_time() - start
+    return dict(kind="policy_share", env=env_name, episodes=episodes, steps=steps, policy_s=policy.seconds,
+                total_s=total, share=policy.seconds / total)
+
+
 def parallel_evaluation_rates(env_name: str, episodes: int, steps: int, workers: int) -> dict:
     """Env steps per wall-clock second of the batched evaluation episodes in ``workers`` processes against one
     (wall time: the workers' CPU is not this process's), and whether both played the same episodes."""
@@ -105,6 +133,13 @@ def table(rows: list[dict]) -> str:
         if r["kind"] == "evaluation":
             lines.append(f"{r['env']:24s} {r['episodes']:>8d} {r['steps']:>5d} {r['batched']:>8.0f} "
                          f"{r['sequential']:>10.0f} {r['ratio']:>6.2f}")
+    shares = [r for r in rows if r["kind"] == "policy_share"]
+    if shares:
+        lines += ["", "evaluation: the policy's share of the batched episodes' CPU time (the most a K-policy pass saves)",
+                  f"{'env':24s} {'episodes':>8s} {'steps':>5s} {'policy s':>8s} {'total s':>7s} {'share':>6s}"]
+        for r in shares:
+            lines.append(f"{r['env']:24s} {r['episodes']:>8d} {r['steps']:>5d} {r['policy_s']:>8.2f} "
+                         f"{r['total_s']:>7.2f} {r['share']:>6.1%}")
     parallel = [r for r in rows if r["kind"] == "evaluation_workers"]
     if parallel:
         lines += ["", "evaluation in worker processes: env steps per wall-clock second; ratio = workers / one process",
@@ -125,8 +160,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--batch", type=int, default=32, help="copies per rollout env")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--eval-steps", type=int, default=300)
-    parser.add_argument("--parts", nargs="+", choices=["resampling", "evaluation", "workers"],
-                        default=["resampling", "evaluation", "workers"], help="the measurements to run")
+    parts = ["resampling", "evaluation", "policy_share", "workers"]
+    parser.add_argument("--parts", nargs="+", choices=parts, default=parts, help="the measurements to run")
     parser.add_argument("--workers", type=int, default=2,
                         help="worker processes of the parallel evaluation (its row: 2 x --episodes episodes)")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -140,6 +175,9 @@ def main(argv=None) -> list[dict]:
                 print(table(rows[-1:]).splitlines()[2], flush=True)
         if "evaluation" in args.parts:
             rows.append(evaluation_rates(env_name, args.episodes, args.eval_steps))
+            print(table(rows[-1:]).splitlines()[-1], flush=True)
+        if "policy_share" in args.parts:
+            rows.append(policy_share(env_name, args.episodes, args.eval_steps))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
         if "workers" in args.parts and args.workers > 1:
             rows.append(parallel_evaluation_rates(env_name, args.workers * args.episodes, args.eval_steps,
