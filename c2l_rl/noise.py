@@ -28,6 +28,7 @@ from c2l_rl.validation import check_int
 
 __all__ = [
     "DISTRIBUTIONS",
+    "confounded_action_noise",
     "DEFAULT_SHAPE_PARAMS",
     "sample_noise",
     "tcn_autocorrelation",
@@ -213,6 +214,70 @@ def tcn_noise(
     u = sample_noise(rng, distribution, (num_steps + w.size - 1,), params=params)
     # n_t = sum_j c_j u_{t-j}: u[t + d - 1] is u_t, so a valid convolution with c gives n_0..n_{T-1}
     return np.convolve(u, w, mode="valid")
+
+
+def confounded_action_noise(
+    config: Mapping[str, Any],
+    num_series: int,
+    num_steps: int,
+    action_dim: int,
+    *,
+    seed: int,
+) -> np.ndarray:
+    """Fresh draws of the action noise a :class:`c2l_rl.ConfoundingNoise` with this ``config`` adds, stationary.
+
+    Series ``i`` is ``scale * sum_{j<d} c_j u_{t-j} + e_t`` for ``t = 0..num_steps-1`` (one confounder per step
+    shared by the action dimensions, or one per dimension, as ``config["shared"]`` says), its ``d - 1``
+    pre-series confounders drawn too: what the demonstrations' commanded action adds to the expert's, from a
+    generator of its own (an oracle resampler rolls the confounded expert with it:
+    :func:`c2l_rl.resample_from_iv`'s ``action_noise``).
+
+    Args:
+        config: ``ConfoundingNoise(...).config`` (or the same keys: ``duration``, ``distribution``, ``scale``,
+            ``weights``, ``distribution_params``, ``action_noise_scale``, ``action_noise_distribution``,
+            ``action_noise_params``, ``standardize``, ``shared``).
+        num_series, num_steps, action_dim: the output's shape, each ``>= 1``.
+
+    Keyword Args:
+        seed: the generator's seed ``>= 0``.
+
+    Returns:
+        a float32 array ``[num_series, num_steps, action_dim]``.
+
+    Examples:
+        >>> from c2l_rl import ConfoundingNoise
+        >>> config = ConfoundingNoise(3, scale=0.5).config
+        >>> x = confounded_action_noise(config, 4000, 6, 2, seed=0)
+        >>> x.shape, bool((x[..., 0] == x[..., 1]).all())  # one confounder shared by the action dims
+        ((4000, 6, 2), True)
+        >>> round(float(x.var()), 1)  # sum_j c_j^2 scale^2 = 3 * 0.25
+        0.8
+        >>> corr = lambda lag: float(np.corrcoef(x[:, 0, 0], x[:, lag, 0])[0, 1])
+        >>> round(corr(1), 1), abs(corr(3)) < 0.05  # 2/3 at lag 1; nothing shared from lag d = 3 on
+        (0.7, True)
+    """
+    if not isinstance(config, Mapping) or "duration" not in config:
+        raise ValueError(f"config must be a ConfoundingNoise(...).config mapping, got {config!r}.")
+    num_series = check_int("num_series", num_series, minimum=1)
+    num_steps = check_int("num_steps", num_steps, minimum=1)
+    action_dim = check_int("action_dim", action_dim, minimum=1)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}.")
+    weights = _tcn_weights(int(config["duration"]), config.get("weights"))
+    standardize = bool(config.get("standardize", True))
+    rng = np.random.default_rng(seed)
+    width = 1 if config.get("shared", True) else action_dim
+    u = sample_noise(rng, config.get("distribution", "normal"), (num_series, num_steps + weights.size - 1, width),
+                     standardize=standardize, params=config.get("distribution_params")) * float(config.get("scale", 1.0))
+    # n_t = sum_j c_j u_{t-j}, with u_t at index t + d - 1 of the series
+    windows = np.lib.stride_tricks.sliding_window_view(u, weights.size, axis=1)  # [S, T, m, d], oldest first
+    noise = windows @ weights[::-1]  # [S, T, m]
+    noise = np.broadcast_to(noise, (num_series, num_steps, action_dim)).copy()
+    e_scale = float(config.get("action_noise_scale", 0.0))
+    if e_scale > 0:
+        noise += e_scale * sample_noise(rng, config.get("action_noise_distribution", "normal"), noise.shape,
+                                        standardize=standardize, params=config.get("action_noise_params"))
+    return noise.astype(np.float32)
 
 
 def tcn_autocorrelation(weights: Sequence[float], *, max_lag: int) -> np.ndarray:

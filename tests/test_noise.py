@@ -5,9 +5,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from c2l_rl import ConfoundingNoise, make_env
 from c2l_rl.noise import (
     DEFAULT_SHAPE_PARAMS,
     DISTRIBUTIONS,
+    confounded_action_noise,
     sample_noise,
     tcn_autocorrelation,
     tcn_noise,
@@ -106,3 +108,27 @@ def test_invalid_inputs_raise_clear_errors():
         tcn_noise(rng, "normal", 10, duration=2, weights=(1.0,))
     with pytest.raises(ValueError, match="max_lag"):
         tcn_autocorrelation([1.0], max_lag=-1)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_confounded_action_noise_has_the_law_of_the_transforms_noise(shared):
+    """Fresh offline draws have the variance and autocovariance of what ConfoundingNoise adds on an env, with the
+    i.i.d. action noise on top and one confounder per dimension when not shared."""
+    transform = ConfoundingNoise(3, distribution="laplace", scale=0.4, weights=[1.0, 0.5, 0.25],
+                                 action_noise_scale=0.2, shared=shared, seed=0)
+    env = make_env("Linear", seed=0, batch_size=[100]).append_transform(transform)
+    online = env.rollout(200, env.base_env.expert_policy())["confounding_noise"].double().numpy()  # [B, T, da]
+    da = online.shape[-1]
+    offline = confounded_action_noise(transform.config, 2000, 10, da, seed=1).astype(np.float64)
+    variance = 0.16 * (1 + 0.25 + 0.0625) + 0.04
+    lag1 = 0.16 * (0.5 + 0.125)
+    for draws in (online, offline):
+        x_t, x_next = draws[:, :-1].reshape(-1, da), draws[:, 1:].reshape(-1, da)
+        assert np.allclose(x_t.var(0), variance, rtol=0.06)
+        assert np.allclose((x_t * x_next).mean(0), lag1, atol=0.02)
+    cross = (offline[..., 0] * offline[..., 1]).mean()
+    assert abs(cross - (variance - 0.04 if shared else 0.0)) < 0.02  # the dims share the confounder, not e_t
+    with pytest.raises(ValueError, match="config"):
+        confounded_action_noise({"scale": 1.0}, 1, 1, 1, seed=0)
+    with pytest.raises(ValueError, match="seed"):
+        confounded_action_noise(transform.config, 1, 1, 1, seed=-1)

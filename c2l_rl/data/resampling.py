@@ -65,6 +65,7 @@ def resample_from_iv(
     conditional: bool = True,
     simulator_noise: str | None = None,
     noise_entries: int = 2,
+    action_noise: Callable[[int, int, int], torch.Tensor] | None = None,
     batch_size: int | None = None,
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
     deterministic: bool = True,
@@ -115,6 +116,11 @@ def resample_from_iv(
         noise_entries: how many trailing ``sim_state`` entries key the in-step randomness
             (the package's envs store ``(episode_seed, step)``: 2). ``"fresh"`` overwrites the
             first of them with new seeds, ``"block"`` copies all of them from the block's first step.
+        action_noise: with ``action_model="policy"``, additive noise on the policy's actions: called once as
+            ``action_noise(rollouts, k, seed)``, it returns a ``[rollouts, k, da]`` tensor (or array), row ``r`` for
+            rollout ``r`` (the usable steps in order, ``S`` rollouts each). With the clean expert as ``policy`` and
+            fresh confounders (:func:`c2l_rl.noise.confounded_action_noise`) it rolls the confounded expert: an
+            oracle resampler, for diagnosis. ``None``: the policy's actions as they are.
         batch_size: batch of the env built when ``env`` is a callable. ``None`` (default) sizes
             it from ``memory_budget_mb`` (see :func:`rollout_batch_size`).
         memory_budget_mb: memory the rollout sub-envs may take when ``batch_size`` is ``None``;
@@ -161,6 +167,9 @@ def resample_from_iv(
         raise ValueError(
             "simulator_noise='block' replays the noise of residual blocks: use action_model='residual_blocks'."
         )
+    if action_noise is not None and action_model != "policy":
+        raise ValueError("action_noise adds noise to a policy's actions: use action_model='policy' (residual blocks "
+                         "bring their own noise).")
     if batch_size is not None:
         batch_size = check_int("batch_size", batch_size, minimum=1)
     if not isinstance(data, TensorDictBase) or data.batch_dims != 2:
@@ -206,6 +215,10 @@ def resample_from_iv(
     if simulator_noise == "fresh":
         fresh = torch.as_tensor(rng.integers(0, _MAX_SEED, size=starts.shape[0]), dtype=torch.float64)
         starts[:, starts.shape[-1] - noise_entries] = fresh
+
+    if action_noise is not None:
+        residuals = _action_noise(action_noise, starts.shape[0], lag, int(rng.integers(0, _MAX_SEED)),
+                                  data.get(action_key, default=None))
 
     own_env = not isinstance(env, EnvBase)
     if own_env and not callable(env):
@@ -414,6 +427,21 @@ class _ResidualBlocks:
         """``[B, entries]`` trailing ``sim_state`` entries (noise keys) at each block's first step."""
         flat = sim_state.reshape(-1, sim_state.shape[-1]).cpu().to(torch.float64)
         return flat[self.start_positions, flat.shape[-1] - entries:]
+
+
+def _action_noise(action_noise, rollouts: int, lag: int, seed: int, actions) -> torch.Tensor:
+    """The caller's additive action noise of every rollout, checked: ``[rollouts, lag, da]``, finite."""
+    if not callable(action_noise):
+        raise ValueError(f"action_noise must be a callable (rollouts, k, seed) -> [rollouts, k, da], got "
+                         f"{type(action_noise).__name__}.")
+    noise = torch.as_tensor(action_noise(rollouts, lag, seed), dtype=torch.float32)
+    da = None if actions is None else actions.shape[-1]
+    if noise.ndim != 3 or noise.shape[:2] != (rollouts, lag) or (da is not None and noise.shape[-1] != da):
+        raise ValueError(f"action_noise must return [rollouts, k, da] = [{rollouts}, {lag}, {da or 'da'}], got "
+                         f"{tuple(noise.shape)}.")
+    if not bool(torch.isfinite(noise).all()):
+        raise ValueError("action_noise returned NaN or inf entries.")
+    return noise
 
 
 def _rollouts(env, policy, starts, residuals, lag, deterministic, observation_key,

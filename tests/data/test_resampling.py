@@ -13,9 +13,10 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, PendulumEnv, SerialEnv
 
-from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv
+from c2l_rl import ConfoundingNoise, IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv
 from c2l_rl.data.resampling import usable_iv_steps
 from c2l_rl.envs.rollout import ROLLOUT_ENV_FOOTPRINT_MB, RolloutEnvFactory, rollout_batch_size
+from c2l_rl.noise import confounded_action_noise
 
 
 def _clean_expert_data(n=3, t=12, seed=0, lag=None, **env_kwargs):
@@ -51,6 +52,43 @@ def test_replaying_the_recorded_noise_reproduces_the_recorded_states_exactly(lag
         for j in range(2):
             torch.testing.assert_close(res[:, lag:, j], data["observation"][:, lag:], rtol=0, atol=1e-6)
         assert (res[:, :lag] == 0).all()
+
+
+@pytest.mark.parametrize("lag", [1, 3])
+def test_the_recorded_confounders_as_action_noise_replay_confounded_demonstrations_exactly(lag):
+    """action_noise is added to the policy's actions of each rollout: the clean expert with the demonstrations' own
+    confounding noise (rollouts in usable-step order, S per step) and the recorded simulator noise reproduces the
+    confounded states; fresh confounders (the oracle resampler) move them."""
+    env = make_env("Linear", seed=0, batch_size=[3]).append_transform(ConfoundingNoise(3, scale=0.3, seed=0))
+    expert = env.base_env.expert_policy()
+    data = IVFinder(lag=lag)(env.rollout(12, expert))
+    n, t = data["iv_mask"].nonzero(as_tuple=True)
+    steps = t[:, None] - lag + torch.arange(lag)  # actions t-k .. t-1 of each usable step
+    recorded = data["confounding_noise"][n[:, None], steps].repeat_interleave(2, dim=0)  # [V * S, k, da]
+    seen = []
+
+    def replay(rollouts, k, seed):
+        seen.append((rollouts, k, seed))
+        return recorded
+
+    out = resample_from_iv(make_env("Linear", batch_size=[5]), expert, data.clone(), num_samples=2,
+                           action_model="policy", simulator_noise="recorded", action_noise=replay, seed=0)
+    assert seen[0][:2] == (recorded.shape[0], lag)
+    for j in range(2):
+        torch.testing.assert_close(out["resampled_observation"][:, lag:, j], data["observation"][:, lag:],
+                                   rtol=0, atol=1e-5)
+    fresh = resample_from_iv(
+        make_env("Linear", batch_size=[5]), expert, data.clone(), num_samples=2, action_model="policy",
+        simulator_noise="recorded", seed=0,
+        action_noise=lambda r, k, seed: confounded_action_noise(ConfoundingNoise(3, scale=0.3).config, r, k, 2,
+                                                                seed=seed))
+    moved = (fresh["resampled_observation"][:, lag:] - out["resampled_observation"][:, lag:]).abs()
+    assert bool((moved.amax(-1) > 1e-3).all())  # every draw moved by fresh confounders
+    with pytest.raises(ValueError, match="action_model='policy'"):
+        resample_from_iv(env, expert, data.clone(), action_noise=replay)
+    with pytest.raises(ValueError, match=r"\[rollouts, k, da\]"):
+        resample_from_iv(make_env("Linear", batch_size=[5]), expert, data.clone(), action_model="policy",
+                         action_noise=lambda r, k, seed: torch.zeros(r, k + 1, 2))
 
 
 def test_policy_model_with_fresh_noise_has_the_conditional_law_of_the_closed_loop():
