@@ -33,6 +33,7 @@ from c2l_rl.validation import check_int, check_seed
 __all__ = [
     "ACTION_MODELS",
     "NO_SIM_STATE_MESSAGE",
+    "RESAMPLED_KEY",
     "SIMULATOR_NOISE",
     "resample_from_iv",
     "usable_iv_steps",
@@ -40,6 +41,8 @@ __all__ = [
 
 _MAX_SEED = 2**31 - 1
 
+#: Where :func:`resample_from_iv` writes its draws by default (what C2L / DoubIL train on).
+RESAMPLED_KEY = "resampled_observation"
 #: The action models of :func:`resample_from_iv`.
 ACTION_MODELS = ("residual_blocks", "policy")
 #: Where the simulator's in-step randomness of a rollout comes from (see :func:`resample_from_iv`).
@@ -72,7 +75,7 @@ def resample_from_iv(
     ridge: float = 1e-6,
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
-    out_key: NestedKey = "resampled_observation",
+    out_key: NestedKey = RESAMPLED_KEY,
     progress: bool = False,
 ) -> TensorDictBase:
     """Writes ``S = num_samples`` independent ``k``-step rollouts from ``s_{t-k}`` per usable step.

@@ -25,7 +25,7 @@ import warnings
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.objectives import BCLoss
@@ -40,7 +40,7 @@ from c2l_rl.objectives.resampling import ResamplingIVLoss
 from c2l_rl.optim.optimistic import OptimisticAdam
 from c2l_rl.training.loop import TrainLog, frozen_copy, valid_steps
 from c2l_rl.training.config import Stage2Config
-from c2l_rl.training.methods import game_weight_decays, method_lag, resampling_estimator, train_policy
+from c2l_rl.training.methods import game_weight_decays, method_lag, presampled, resampling_estimator, train_policy
 from c2l_rl.training.networks import ConcatInputs, make_actor, make_discriminator
 from c2l_rl.transforms.iv import IVFinder
 from c2l_rl.validation import check_device, check_int, check_seed
@@ -336,14 +336,18 @@ class _Ensemble:
         return self._bc_ensemble(datasets, steps=steps)[0]
 
     def _train_resampling(self):
-        if any("sim_state" not in d.keys() for d in self.datasets):
+        given = [presampled(d, lag) for d, lag in zip(self.datasets, self.lags)]
+        if any("sim_state" not in d.keys() for d, done in zip(self.datasets, given) if not done):
             raise ValueError(NO_SIM_STATE_MESSAGE)
         rs, train = self.cfg["resampling"], self.cfg["train"]
-        bcs = self._bcs()
+        bcs = None if all(given) else self._bcs()
         factory = RolloutEnvFactory(self.env_name, self.env_kwargs)
         annotated: list[TensorDictBase] = [None] * len(self.seeds)
 
         def resample(i):  # under the seed's torch.manual_seed, before its actor is drawn, as train_policy does
+            if given[i]:  # resampled by the caller: trained on as it is
+                annotated[i] = self.datasets[i]
+                return
             data = IVFinder(lag=self.lags[i])(self.datasets[i].clone())
             annotated[i] = resample_from_iv(
                 factory, frozen_copy(bcs[i]).to("cpu"), data, num_samples=rs["num_samples"], seed=self.seeds[i],

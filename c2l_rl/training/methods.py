@@ -36,9 +36,9 @@ from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.objectives import BCLoss
 
-from c2l_rl.data.resampling import NO_SIM_STATE_MESSAGE, resample_from_iv
+from c2l_rl.data.resampling import NO_SIM_STATE_MESSAGE, RESAMPLED_KEY, resample_from_iv
 from c2l_rl.envs.rollout import RolloutEnvFactory
-from c2l_rl.instruments import IV_MASK_KEY, annotate_instrument
+from c2l_rl.instruments import IV_LAG_KEY, IV_MASK_KEY, annotate_instrument
 from c2l_rl.objectives.minimax import MinimaxIVLoss
 from c2l_rl.objectives.resampling import ESTIMATORS, ResamplingIVLoss
 from c2l_rl.optim.optimistic import OptimisticAdam
@@ -61,6 +61,7 @@ __all__ = [
     "linear_gain_error",
     "make_rollout_env",
     "method_lag",
+    "presampled",
     "register_method",
     "train_policy",
 ]
@@ -330,18 +331,49 @@ def resampling_estimator(estimator: str, hidden_sizes) -> str:
     return estimator
 
 
+def presampled(data: TensorDictBase, lag: int) -> bool:
+    """Whether ``data`` already holds :func:`~c2l_rl.resample_from_iv`'s draws for ``lag`` (C2L and DoubIL then
+    train on them as they are, without a BC policy or rollouts: resample once, train several policies).
+
+    Raises:
+        ValueError: for draws without their ``iv_lag`` annotation, or made for another lag.
+
+    Examples:
+        >>> from c2l_rl import IVFinder, make_env, resample_from_iv
+        >>> expert = make_env("Linear").base_env.expert_policy()
+        >>> demos = IVFinder(lag=2)(make_env("Linear", seed=1).rollout(20, expert).unsqueeze(0))
+        >>> presampled(demos, 2)
+        False
+        >>> presampled(resample_from_iv(make_env("Linear", batch_size=[8]), expert, demos, seed=0), 2)
+        True
+    """
+    if RESAMPLED_KEY not in data.keys():
+        return False
+    if IV_LAG_KEY not in data.keys():
+        raise ValueError(f"The demonstrations hold {RESAMPLED_KEY!r} but no {IV_LAG_KEY!r}: resample them with "
+                         "c2l_rl.resample_from_iv on IVFinder-annotated data.")
+    lags = torch.unique(data.get(IV_LAG_KEY))
+    if lags.numel() != 1 or int(lags) != lag:
+        raise ValueError(f"The demonstrations hold resampled states for lag {lags.tolist()}, but the method's lag "
+                         f"is {lag}: resample them at lag {lag}, or drop {RESAMPLED_KEY!r}.")
+    return True
+
+
 def _train_resampling(ctx: TrainContext) -> tuple[TensorDictModule, TrainLog]:
-    if "sim_state" not in ctx.data.keys():
-        raise ValueError(NO_SIM_STATE_MESSAGE)  # before training BC for nothing
     rs, train_cfg = ctx.cfg["resampling"], ctx.cfg["train"]
-    bc = _bc_for(ctx)
-    annotated = IVFinder(lag=ctx.lag)(ctx.data.clone())
-    annotated = resample_from_iv(
-        RolloutEnvFactory(ctx.env_name, ctx.env_kwargs), frozen_copy(bc).to("cpu"), annotated,
-        num_samples=rs["num_samples"], seed=ctx.seed, batch_size=rs["batch_size"],
-        memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"],
-        progress=ctx.progress,
-    )
+    if presampled(ctx.data, ctx.lag):
+        annotated = ctx.data
+    else:
+        if "sim_state" not in ctx.data.keys():
+            raise ValueError(NO_SIM_STATE_MESSAGE)  # before training BC for nothing
+        bc = _bc_for(ctx)
+        annotated = IVFinder(lag=ctx.lag)(ctx.data.clone())
+        annotated = resample_from_iv(
+            RolloutEnvFactory(ctx.env_name, ctx.env_kwargs), frozen_copy(bc).to("cpu"), annotated,
+            num_samples=rs["num_samples"], seed=ctx.seed, batch_size=rs["batch_size"],
+            memory_budget_mb=rs["memory_budget_mb"], action_model=rs["action_model"], conditional=rs["conditional"],
+            progress=ctx.progress,
+        )
     actor = make_actor(ctx.obs_dim, ctx.action_dim, ctx.cfg["actor"]).to(ctx.device)
     loss = ResamplingIVLoss(actor, estimator=resampling_estimator(rs["estimator"], ctx.cfg["actor"]["hidden_sizes"]))
     optimizer = torch.optim.Adam(actor.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])

@@ -4,8 +4,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from c2l_rl import collect_demonstrations, load_expert, make_env
+from c2l_rl import IVFinder, collect_demonstrations, load_expert, make_env, resample_from_iv
+from c2l_rl.envs.rollout import RolloutEnvFactory
+from c2l_rl.training.config import Stage2Config
 from c2l_rl.training.convergence import MomentViolation, split_trajectories
+from c2l_rl.training.ensemble import train_policies
+from c2l_rl.training.loop import frozen_copy
 from c2l_rl.training.methods import (
     METHODS,
     lag_source,
@@ -143,3 +147,26 @@ def test_resampling_estimator_auto_rule():
     assert resampling_estimator("auto", [256, 256]) == "sample_mean"
     with pytest.raises(ValueError, match="resampling.estimator must be"):
         resampling_estimator("median", [])
+
+
+def test_presampled_demonstrations_are_trained_on_as_they_are(linear_data, bc):
+    """Demonstrations that already hold resample_from_iv's draws train C2L without rollouts or a BC policy (one
+    resample, several policies; the oracle resampler uses it), as well as the resampling train_policy does itself
+    (the actor's initial draw differs: the rollouts no longer precede it), alone or in an ensemble; draws for another
+    lag are refused."""
+    data, gain = linear_data
+    kwargs = dict(env_name="Linear", cfg=_cfg(), seed=3, env_kwargs={"system_seed": 1}, progress=False)
+    itself, _ = train_policy("c2l", data, lag=2, bc_policy=bc, **kwargs)
+    cfg = Stage2Config.from_mapping(_cfg()).as_dict()["resampling"]
+    draws = resample_from_iv(RolloutEnvFactory("Linear", {"system_seed": 1}), frozen_copy(bc),
+                             IVFinder(lag=2)(data.clone()), num_samples=cfg["num_samples"], seed=3,
+                             action_model=cfg["action_model"], conditional=cfg["conditional"])
+    given, _ = train_policy("c2l", draws, lag=2, **kwargs)  # no bc_policy: none is needed
+    errors = [linear_gain_error(p, gain) for p in (bc, itself, given)]
+    assert errors[2] < 0.5 * errors[0] and abs(errors[2] - errors[1]) < 0.1 * errors[0], errors
+    [(ensemble, _)] = train_policies("c2l", [draws], seeds=[3], lag=2,
+                                     **{k: v for k, v in kwargs.items() if k != "seed"})
+    for a, b in zip(given.parameters(), ensemble.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="for lag \\[2\\]"):
+        train_policy("doubil", draws, lag=1, **kwargs)
